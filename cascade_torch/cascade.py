@@ -86,6 +86,7 @@ class CascadeConfig:
             Eq. 2 never increases) or "stage" (against the stage's own ground truth,
             consistent with target="stage"; then only that loss is monotone).
         gn_damping: Levenberg-Marquardt damping of precondition="gauss_newton".
+        gn_iters: Gauss-Newton steps summed into each target of precondition="gauss_newton".
         line_search_beta0: first trial step of a group's first line search (later
             stages start from the previous beta of their group).
         line_search_rel_tol: relative accuracy of beta at which Brent's method stops.
@@ -94,6 +95,20 @@ class CascadeConfig:
         learn_root_offset: replace those by the training-set mean of `q*_root - mode`.
         init_pose: "a_pose" (paper §4.3) or "mean" (the training set's mean joint
             angles; root rotation 0, so still upright and facing the camera).
+        target_weight: "none" or "joint_metric": fit the learner on targets whose
+            columns are scaled by `sqrt(mean diag(J^T J))` of the stage's DOF (how far
+            the joints move per unit of each DOF), so the forest's squared-error splits
+            weigh a DOF by its effect on the joints instead of by its unit (metres
+            against radians, a wrist against the pelvis); the predictions are scaled
+            back, so the model's outputs keep their meaning. No effect on
+            joint_position, whose outputs are all metres.
+        state_update: how the training poses move after a stage: "in_sample" (the
+            fitted learner's predictions on its own training frames, Algorithm 1
+            verbatim) or "oob" (each frame moved by the trees that did not see it,
+            `learners.forest.oob_predictions`, the same for the line search): deep trees
+            nearly reproduce their training targets, so in-sample updates leave the
+            training poses far closer to the truth than test poses at the same stage,
+            and every later stage learns from residuals it will never meet at test time.
         seed: seeds every stage's feature sampling, subsampling and learner.
     """
 
@@ -111,6 +126,7 @@ class CascadeConfig:
     max_train_samples: Optional[int] = None
     line_search_loss: str = "full"
     gn_damping: float = 0.1
+    gn_iters: int = 1
     line_search_beta0: float = 1.0
     line_search_rel_tol: float = 1e-3
     init_bandwidth: float = 0.1
@@ -121,6 +137,8 @@ class CascadeConfig:
     init_height_offset: float = 0.14
     learn_root_offset: bool = True
     init_pose: str = "mean"
+    target_weight: str = "joint_metric"
+    state_update: str = "in_sample"
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -142,6 +160,10 @@ class CascadeConfig:
             bad("init_pose", "'a_pose' or 'mean'")
         if self.feature_mode not in FEATURE_MODES:
             bad("feature_mode", f"one of {list(FEATURE_MODES)}")
+        if self.target_weight not in ("none", "joint_metric"):
+            bad("target_weight", "'none' or 'joint_metric'")
+        if self.state_update not in ("in_sample", "oob"):
+            bad("state_update", "'in_sample' or 'oob'")
         if self.line_search_loss not in ("full", "stage"):
             bad("line_search_loss", "'full' or 'stage'")
         for k in ("root_stages", "torso_stages", "limb_stages"):
@@ -150,7 +172,7 @@ class CascadeConfig:
                 bad(k, "an integer >= 0")
         if self.root_stages + self.torso_stages + self.limb_stages == 0:
             bad("root_stages", "at least one stage in total (root + torso + limb stages >= 1)")
-        for k, lo in (("n_features", 1), ("init_iters", 0), ("init_stride", 1), ("init_points", 1)):
+        for k, lo in (("n_features", 1), ("gn_iters", 1), ("init_iters", 0), ("init_stride", 1), ("init_points", 1)):
             v = getattr(self, k)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 bad(k, f"an integer >= {lo}")
@@ -208,6 +230,13 @@ class LinearStageRegressor(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         return torch.addmm(self.bias, x.clamp(-10.0, 10.0), self.weight)
+
+    @torch.jit.unused
+    def scale_outputs_(self, scale: Tensor) -> "LinearStageRegressor":
+        """Multiply every output column by `scale` (D,) in place."""
+        self.weight.mul_(scale[None, :])
+        self.bias.mul_(scale)
+        return self
 
 
 class LinearLearner:
@@ -634,7 +663,8 @@ class CascadeFitter:
         self.cfg = cfg
         self.learner = learner
         self.skeleton = skeleton if skeleton is not None else Skeleton.default()
-        self.objective = make_objective(cfg.objective, self.skeleton, cfg.precondition, cfg.target, cfg.gn_damping)
+        self.objective = make_objective(cfg.objective, self.skeleton, cfg.precondition, cfg.target, cfg.gn_damping,
+                                        cfg.gn_iters)
         self.train = _as_frameset(train)
         self.val = _as_frameset(val)
         if self.train is None or len(self.train) == 0:
@@ -698,6 +728,15 @@ class CascadeFitter:
     def _loss(self, tr: _Track) -> float:
         return float(self.objective.loss(tr.state, tr.gt, tr.frames.bones).double().mean())
 
+    def _target_weight(self, tr: _Track, dims: Tensor, n: int = 4096) -> Optional[Tensor]:
+        """(D,) float32 column weights of `target_weight="joint_metric"`, or None."""
+        if self.cfg.target_weight == "none" or not self.objective.state_is_q:
+            return None
+        N = tr.state.shape[0]
+        rows = torch.unique(torch.linspace(0, N - 1, min(N, n)).round().long())
+        jac = self.skeleton.jacobian(tr.state[rows], tr.frames.bones[rows])[:, :, dims]
+        return (jac.double() ** 2).sum(1).mean(0).sqrt().clamp_min(1e-6).float()
+
     # -------------------------------------------------------------------- fit
     def fit_stage(self) -> Dict[str, Any]:
         """Fit the next stage and move the states; returns its logs.
@@ -725,17 +764,41 @@ class CascadeFitter:
         times["features"] = time.perf_counter() - t
         t = time.perf_counter()
         N = X.shape[0]
+        rows: Optional[Tensor] = None
         if cfg.max_train_samples is not None and cfg.max_train_samples < N:
             sg = torch.Generator().manual_seed(derived_seed(cfg.seed, h, "subsample"))
             rows = torch.randperm(N, generator=sg)[: cfg.max_train_samples].sort().values
-            reg = _fit_learner(self.learner, X[rows], Y[rows], derived_seed(cfg.seed, h, "learner"))
+        Xf, Yf = (X, Y) if rows is None else (X[rows], Y[rows])
+        weight = self._target_weight(tr, dims)
+        if weight is not None:
+            Yf = Yf * weight
+        seed = derived_seed(cfg.seed, h, "learner")
+        oob: Optional[Tensor] = None
+        if cfg.state_update == "oob":
+            if not hasattr(self.learner, "fit_oob"):
+                raise ValueError(f"CascadeConfig.state_update='oob' needs a learner with fit_oob (a bootstrap "
+                                 f"forest); {type(self.learner).__name__} has none")
+            reg, oob = self.learner.fit_oob(Xf, Yf, seed=seed)
         else:
-            reg = _fit_learner(self.learner, X, Y, derived_seed(cfg.seed, h, "learner"))
+            reg = _fit_learner(self.learner, Xf, Yf, seed)
+        del Xf, Yf
+        if weight is not None:
+            if not hasattr(reg, "scale_outputs_"):
+                raise ValueError(f"CascadeConfig.target_weight='joint_metric' needs a regressor with "
+                                 f"scale_outputs_; {type(reg).__name__} has none")
+            reg.scale_outputs_(1.0 / weight)
+            if oob is not None:
+                oob = oob / weight
         reg.eval()
         times["fit"] = time.perf_counter() - t
         t = time.perf_counter()
-        with torch.no_grad():
-            G = reg(X).float()
+        if oob is not None and rows is None:
+            G = oob
+        else:
+            with torch.no_grad():
+                G = reg(X).float()
+            if oob is not None:
+                G[rows] = oob  # the other frames are unseen by every tree already
         del X
         times["predict"] = time.perf_counter() - t
         t = time.perf_counter()

@@ -1,43 +1,38 @@
 """Pure tensor forward kinematics and geometric Jacobians for tree skeletons.
 
 These functions hold no state: the tree (parents, rotation slots, offsets) comes in
-as tensors, so the same code serves the `Skeleton` module, training on 200 K poses
-at once and the TorchScript runtime at batch 1. World transforms are composed one
-tree level at a time (all joints of a level in one batched matmul), which keeps the
-op count at a few per level instead of a few per joint. Everything is scriptable
-with `torch.jit.script` and works in float32 and float64.
+as tensors, so the same code serves the `Skeleton` module and training on 200 K poses
+at once. The work is done *component-major*: a pose batch is held as `(..., B)` with
+the batch last, so every rotation entry, coordinate and angle is one contiguous
+vector of B values and each step of FK or the Jacobian is a handful of elementwise
+ops over long vectors (no 3x3 matmuls of tiny matrices, no strided writes). World
+transforms are composed one tree level at a time (all joints of a level at once),
+and the batch is cut into chunks that stay in cache. The batch-major functions
+(`forward_kinematics`, `joints_and_jacobian`) wrap this for callers. Everything is
+scriptable with `torch.jit.script` and works in float32 and float64.
 """
 
 
-from typing import List, Tuple
+from typing import List, Optional, Tuple
 
 import torch
 from torch import Tensor
 
-
-def axis_rotations(angle: Tensor, axis: Tensor) -> Tensor:
-    """Rotation matrices about coordinate axes.
-
-    Args:
-        angle: (...,) radians.
-        axis: long in {0, 1, 2} (x, y, z), broadcastable to `angle`.
-
-    Returns:
-        (..., 3, 3) rotation matrices `R_axis(angle)` (right-handed, active).
-    """
-    # R = I + sin K + (1 - cos) K^2 = (I + K^2) + sin K - cos K^2 with K the axis' skew matrix.
-    eye = torch.eye(3, dtype=angle.dtype, device=angle.device)
-    e = eye[axis]  # (..., 3)
-    z = torch.zeros_like(e[..., 0])
-    ex, ey, ez = e.unbind(-1)
-    k = torch.stack([z, -ez, ey, ez, z, -ex, -ey, ex, z], -1).reshape(e.shape[:-1] + (3, 3))
-    k2 = k @ k
-    r = (eye + k2).expand(angle.shape + (3, 3))  # broadcast the constant part
-    r = torch.addcmul(r, torch.sin(angle)[..., None, None], k)
-    return torch.addcmul(r, torch.cos(angle)[..., None, None], k2, value=-1.0)
+# Poses per chunk: big enough that op overhead vanishes, small enough that a chunk's
+# intermediates (a few MB) stay in cache.
+CHUNK = 1024
+# The Jacobian's chunk also holds (chunk, 3 J n_dof) outputs: keep it near L2's size.
+JAC_CHUNK = 1024
 
 
-def local_rotations(q: Tensor, rot_dof: Tensor, rot_axis: Tensor) -> Tuple[Tensor, Tensor]:
+def _with_zero_row(q: Tensor) -> Tensor:
+    """(B, n) batch-major coordinates -> (n + 1, B) component-major with a zero last row."""
+    qz = torch.zeros(q.shape[1] + 1, q.shape[0], dtype=q.dtype, device=q.device)
+    qz[:-1] = q.t()
+    return qz
+
+
+def local_rotations_cm(qz: Tensor, rot_dof: Tensor, rot_axis: Tensor) -> Tensor:
     """Each joint's rotation relative to its parent, from three Tait-Bryan slots.
 
     `R = R_i(q[d0]) @ R_j(q[d1]) @ R_k(q[d2])` with (i, j, k) = `rot_axis[joint]`, a
@@ -45,43 +40,111 @@ def local_rotations(q: Tensor, rot_dof: Tensor, rot_axis: Tensor) -> Tuple[Tenso
     point at DOF index `n_dof`, a zero angle. Every joint is evaluated by the closed
     form of `Rx Ry Rz`: with P the permutation matrix e_x, e_y, e_z -> e_i, e_j, e_k
     and s its sign, `R_i(a) R_j(b) R_k(c) = P (Rx Ry Rz)(s a, s b, s c) P^T`, so all
-    joints share a handful of elementwise ops and one gather, with no 3x3 matmuls.
+    joints share a handful of elementwise ops and one row gather.
 
     Args:
-        q: (B, n_dof) joint coordinates.
+        qz: (n_dof + 1, B) joint coordinates, component-major, with a zero last row.
         rot_dof: (J, 3) long DOF index per slot, `n_dof` where unused.
         rot_axis: (J, 3) long, each row a permutation of (0, 1, 2).
 
     Returns:
-        local: (B, J, 3, 3) local rotations.
-        slot_axes: (B, J, 3, 3) the unit axis of each slot in the parent frame
-            (`slot_axes[:, j, s]` is the axis DOF slot `s` of joint `j` turns about).
+        (3, 3, J, B) local rotations, entry (r, c) of joint j at `[r, c, j]`.
     """
-    B, J = q.shape[0], rot_dof.shape[0]
-    i, j, k = rot_axis.unbind(1)
-    sign = torch.where((j - i) % 3 == 1, 1.0, -1.0).to(q.dtype)  # (J,) +1 for cyclic orders
-    qz = torch.cat([q, torch.zeros_like(q[:, :1])], 1)  # (B, n_dof + 1)
-    ang = qz[:, rot_dof.reshape(-1)].view(B, J, 3) * sign[:, None]
+    J, B = rot_dof.shape[0], qz.shape[1]
+    i, j = rot_axis[:, 0], rot_axis[:, 1]
+    sign = torch.where((j - i) % 3 == 1, 1.0, -1.0).to(qz.dtype)  # (J,) +1 for cyclic orders
+    ang = qz.index_select(0, rot_dof.reshape(-1)).view(J, 3, B) * sign[:, None, None]
     c, s = torch.cos(ang), torch.sin(ang)
-    ca, cb, cc = c.unbind(-1)
-    sa, sb, sc = s.unbind(-1)
+    ca, cb, cc = c[:, 0], c[:, 1], c[:, 2]
+    sa, sb, sc = s[:, 0], s[:, 1], s[:, 2]
     sasb, casb = sa * sb, ca * sb
     m = torch.stack([
         cb * cc, -cb * sc, sb,
         ca * sc + sasb * cc, ca * cc - sasb * sc, -sa * cb,
         sa * sc - casb * cc, sa * cc + casb * sc, ca * cb,
-    ], -1)  # (B, J, 9) = Rx Ry Rz, row major
-    # local[P r, P s] = m[r, s]: gather index for each flat entry of `local`
+    ], 0)  # (9, J, B) = Rx Ry Rz, row major
+    # local[P r, P s] = m[r, s]: source row of every (entry, joint) row of `local`
     inv = torch.argsort(rot_axis, dim=1)  # inv[joint, axis] = slot holding that axis
-    src = (inv[:, :, None] * 3 + inv[:, None, :]).reshape(J, 9)
-    local = m.gather(2, src.unsqueeze(0).expand(B, J, 9)).view(B, J, 3, 3)
-    zero = torch.zeros_like(ca)
-    a1 = torch.stack([zero, ca, sa], -1)  # Rx(a) e_y
-    a2 = torch.stack([sb, -sa * cb, ca * cb], -1)  # Rx(a) Ry(b) e_z
-    a0 = torch.stack([torch.ones_like(ca), zero, zero], -1)
-    v = torch.stack([a0, a1, a2], 2)  # (B, J, 3 slots, 3) in the xyz frame
-    slot_axes = v.gather(3, inv[None, :, None, :].expand(B, J, 3, 3))  # apply P
-    return local, slot_axes
+    src = (inv[:, :, None] * 3 + inv[:, None, :]).reshape(J, 9).t()  # (9, J)
+    rows = src * J + torch.arange(J, device=qz.device)[None, :]
+    return m.view(9 * J, B).index_select(0, rows.reshape(-1)).view(3, 3, J, B)
+
+
+def forward_kinematics_cm(
+    qz: Tensor,
+    offsets: Tensor,
+    rot_dof: Tensor,
+    rot_axis: Tensor,
+    level_parents: List[Tensor],
+    level_sizes: List[int],
+) -> Tuple[Tensor, Tensor]:
+    """World rotations and positions of every joint, component-major, in level order.
+
+    Joints must be numbered level by level (root first, then its children, ...), so a
+    level is a contiguous block whose parents all sit in the previous block; a level
+    then costs two row gathers and six multiply-adds over (level size x B) vectors.
+    The root is translated by `q[0:3]` in the world frame, then rotated.
+
+    Args:
+        qz: (n_dof + 1, B) joint coordinates with a zero last row; rows 0:3 are the
+            root translation.
+        offsets: (3, J, B) or (3, J, 1) each joint's origin in its parent's frame
+            (the root's entry is added to the root translation).
+        rot_dof, rot_axis: (J, 3) Euler slots in level order, see `local_rotations_cm`.
+        level_parents: per level after the root, (n_l,) long index of each joint's
+            parent within the previous level.
+        level_sizes: number of joints per level, root level (size 1) first.
+
+    Returns:
+        R: (3, 3, J, B) world rotations. p: (3, J, B) world positions.
+    """
+    local = local_rotations_cm(qz, rot_dof, rot_axis)
+    Rs: List[Tensor] = [local[:, :, 0:1]]
+    ps: List[Tensor] = [offsets[:, 0:1] + qz[0:3, None]]
+    start = level_sizes[0]
+    for lv, par in enumerate(level_parents):
+        end = start + level_sizes[lv + 1]
+        Rp = Rs[-1].index_select(2, par)  # (3, 3, n, B)
+        L = local[:, :, start:end]
+        off = offsets[:, start:end]
+        R = Rp[:, 0:1] * L[0:1]
+        p = ps[-1].index_select(1, par) + Rp[:, 0] * off[0]
+        for k in range(1, 3):
+            R = torch.addcmul(R, Rp[:, k:k + 1], L[k:k + 1])
+            p = torch.addcmul(p, Rp[:, k], off[k])
+        Rs.append(R)
+        ps.append(p)
+        start = end
+    return torch.cat(Rs, 2), torch.cat(ps, 1)
+
+
+def dof_axes_cm(R: Tensor, qz: Tensor, col_a: Tensor, col_b: Tensor, twist_dof: Tensor, twist_sign: Tensor
+                ) -> Tensor:
+    """World axis of every rotational DOF, read off the world rotations.
+
+    For a joint `R_w = R_parent R_i(a) R_j(b) R_k(c)`: slot 0 turns about column i
+    of `R_parent`, slot 2 about column k of `R_w`, and slot 1 about
+    `R_parent R_i(a) e_j = cos(c) R_w e_j + sigma sin(c) R_w e_i` (sigma = +1 for a
+    cyclic order). So every axis is `cos(t) col_a + sin(t) sigma col_b` with t = 0
+    outside slot 1: two row gathers and a few multiply-adds, no matrix products.
+
+    Args:
+        R: (3, 3, J, B) world rotations (component-major).
+        qz: (n_dof + 1, B) joint coordinates with a zero last row.
+        col_a, col_b: (D,) long column index into the (3 J + 3) columns "column c of
+            joint j" = `c * J + j`, then the world axes x, y, z (the root's parent).
+        twist_dof: (D,) long DOF index of the angle t (`n_dof` for zero).
+        twist_sign: (D,) sigma.
+
+    Returns:
+        (3, D, B) unit axes.
+    """
+    J, B = R.shape[2], R.shape[3]
+    eye = torch.eye(3, dtype=R.dtype, device=R.device)[:, :, None].expand(3, 3, B)
+    cols = torch.cat([R.reshape(3, 3 * J, B), eye], 1)  # (3 rows, 3J + 3 columns, B)
+    t = qz.index_select(0, twist_dof)
+    return (cols.index_select(1, col_a) * torch.cos(t)
+            + cols.index_select(1, col_b) * (torch.sin(t) * twist_sign[:, None]))
 
 
 def forward_kinematics(
@@ -91,96 +154,136 @@ def forward_kinematics(
     rot_axis: Tensor,
     level_parents: List[Tensor],
     level_sizes: List[int],
-    need_axes: bool = True,
+    need_rotations: bool = True,
+    axis_tables: Optional[List[Tensor]] = None,
+    chunk: int = CHUNK,
 ) -> Tuple[Tensor, Tensor, Tensor]:
-    """World rotations and positions of every joint of a tree in level order.
-
-    Joints must be numbered level by level (root first, then its children, ...), so a
-    level is a contiguous block whose parents all sit in the previous block; each level
-    then costs two gathers and two small batched matmuls, whatever its size. The
-    root is translated by `q[:, 0:3]` in the world frame, then rotated.
+    """Batch-major FK: world rotations and positions of every joint in level order.
 
     Args:
         q: (B, n_dof) joint coordinates; `q[:, 0:3]` is the root translation.
-        offsets: (B, J, 3) or (1, J, 3) each joint's origin in its parent's frame,
-            level order (the root's entry is added to the root translation).
-        rot_dof, rot_axis: (J, 3) Euler slots in level order, see `local_rotations`.
-        level_parents: per level after the root, (n_l,) long index of each joint's
-            parent within the previous level.
-        level_sizes: number of joints per level, root level (size 1) first.
-        need_axes: compute the slot axes (Jacobians need them; plain FK does not).
+        offsets: (B, J, 3) or (1, J, 3) each joint's origin in its parent's frame.
+        rot_dof, rot_axis, level_parents, level_sizes: see `forward_kinematics_cm`.
+        need_rotations: also return R (else an empty tensor).
+        axis_tables: `[col_a, col_b, twist_dof, twist_sign]` of `dof_axes_cm` to also
+            return the world axes of the D rotational DOFs; None: no axes.
+        chunk: poses per cache-sized chunk.
 
     Returns:
-        R: (B, J, 3, 3) world rotations. p: (B, J, 3) world positions.
-        axes: (B, J, 3, 3) world axis of each rotation slot, or an empty tensor.
+        R: (B, J, 3, 3) world rotations (or empty). p: (B, J, 3) world positions.
+        a: (B, D, 3) DOF axes (or empty).
     """
-    B = q.shape[0]
-    local, slot_axes = local_rotations(q, rot_dof, rot_axis)
-    off = offsets.expand(B, -1, -1).unsqueeze(-1)  # (B, J, 3, 1)
-    Rs: List[Tensor] = [local[:, 0:1]]
-    ps: List[Tensor] = [off[:, 0:1, :, 0] + q[:, None, 0:3]]
-    Rps: List[Tensor] = [torch.eye(3, dtype=q.dtype, device=q.device).expand(B, 1, 3, 3)]
-    start = level_sizes[0]
-    for lv, par in enumerate(level_parents):
-        end = start + level_sizes[lv + 1]
-        Rp = Rs[-1].index_select(1, par)  # (B, n_l, 3, 3)
-        pp = ps[-1].index_select(1, par)
-        Rps.append(Rp)
-        Rs.append(Rp @ local[:, start:end])
-        ps.append(pp + (Rp @ off[:, start:end]).squeeze(-1))
-        start = end
-    R = torch.cat(Rs, 1)
-    p = torch.cat(ps, 1)
-    if not need_axes:
-        return R, p, torch.empty(0, dtype=q.dtype, device=q.device)
-    # world axis of slot s = R_parent @ v_s, i.e. the rows of V @ R_parent^T
-    axes = slot_axes @ torch.cat(Rps, 1).transpose(-1, -2)  # (B, J, 3 slots, 3)
-    return R, p, axes
+    B, J = q.shape[0], rot_dof.shape[0]
+    R_out = torch.empty(B if need_rotations else 0, J, 3, 3, dtype=q.dtype, device=q.device)
+    p_out = torch.empty(B, J, 3, dtype=q.dtype, device=q.device)
+    tables: List[Tensor] = [] if axis_tables is None else axis_tables
+    D = tables[0].shape[0] if len(tables) > 0 else 0
+    a_out = torch.empty(B if D > 0 else 0, D, 3, dtype=q.dtype, device=q.device)
+    per_pose = offsets.shape[0] != 1
+    off_all = offsets.permute(2, 1, 0)  # (3, J, B or 1)
+    for s in range(0, B, chunk):
+        e = min(B, s + chunk)
+        qz = _with_zero_row(q[s:e])
+        off = off_all[:, :, s:e] if per_pose else off_all
+        R, p = forward_kinematics_cm(qz, off, rot_dof, rot_axis, level_parents, level_sizes)
+        p_out[s:e] = p.permute(2, 1, 0)
+        if need_rotations:
+            R_out[s:e] = R.permute(3, 2, 0, 1)
+        if D > 0:
+            a = dof_axes_cm(R, qz, tables[0], tables[1], tables[2], tables[3])
+            a_out[s:e] = a.permute(2, 1, 0)
+    return R_out, p_out, a_out
 
 
-def geometric_jacobian(
-    p: Tensor, a: Tensor, o: Tensor, ancestor: Tensor, prismatic: Tensor
-) -> Tensor:
-    """Analytic Jacobian of joint positions w.r.t. the joint coordinates.
+def jacobian_sources(J: int, n: int, pair_tables: List[Tensor]) -> Tensor:
+    """(3 J n,) long: for every flat output column of the Jacobian, its row in the
+    per-chunk source `[pair values (3 P); a row of 0; a row of 1]`."""
+    pair_joint, pair_dof, cols, trans_cols = pair_tables
+    P = pair_joint.shape[0]
+    source = torch.full((3 * J * n,), 3 * P, dtype=torch.long, device=cols.device)
+    source[cols] = torch.arange(3 * P, device=cols.device)
+    source[trans_cols] = 3 * P + 1
+    return source
 
-    `dp_j/dq_k = a_k x (p_j - o_k)` for a revolute ancestor DOF k, `a_k` for a
-    prismatic one, 0 otherwise.
+
+def jacobian_chunks(
+    q: Tensor,
+    offsets: Tensor,
+    rot_dof: Tensor,
+    rot_axis: Tensor,
+    level_parents: List[Tensor],
+    level_sizes: List[int],
+    axis_tables: List[Tensor],
+    pair_tables: List[Tensor],
+    source: Tensor,
+    p_out: Tensor,
+    jac: Tensor,
+    start: int,
+    stop: int,
+    chunk: int = JAC_CHUNK,
+) -> int:
+    """Fill rows `start:stop` of `p_out` (B, J, 3) and `jac` (B, 3 J n) (see
+    `joints_and_jacobian`), chunk by chunk; returns the number of poses done."""
+    col_a, col_b, twist_dof, twist_sign, dof_joint = axis_tables
+    pair_joint, pair_dof = pair_tables[0], pair_tables[1]
+    origin = dof_joint.index_select(0, pair_dof)
+    per_pose = offsets.shape[0] != 1
+    off_all = offsets.permute(2, 1, 0)
+    consts = torch.zeros(2, min(stop - start, chunk), dtype=q.dtype, device=q.device)
+    consts[1] = 1.0
+    for s in range(start, stop, chunk):
+        e = min(stop, s + chunk)
+        qz = _with_zero_row(q[s:e])
+        off = off_all[:, :, s:e] if per_pose else off_all
+        R, p = forward_kinematics_cm(qz, off, rot_dof, rot_axis, level_parents, level_sizes)
+        a = dof_axes_cm(R, qz, col_a, col_b, twist_dof, twist_sign).index_select(1, pair_dof)  # (3, P, b)
+        d = p.index_select(1, pair_joint) - p.index_select(1, origin)
+        cr = torch.cat([a[1] * d[2] - a[2] * d[1], a[2] * d[0] - a[0] * d[2], a[0] * d[1] - a[1] * d[0],
+                        consts[:, : e - s]])  # (3P + 2, b): the pair values, then a row of 0, a row of 1
+        # one gather per output row writes every entry once, in order
+        torch.index_select(cr.t().contiguous(), 1, source, out=jac[s:e])
+        p_out[s:e] = p.permute(2, 1, 0)
+    return stop - start
+
+
+def joints_and_jacobian(
+    q: Tensor,
+    offsets: Tensor,
+    rot_dof: Tensor,
+    rot_axis: Tensor,
+    level_parents: List[Tensor],
+    level_sizes: List[int],
+    axis_tables: List[Tensor],
+    pair_tables: List[Tensor],
+) -> Tuple[Tensor, Tensor]:
+    """Joint positions and the analytic geometric Jacobian in one pass.
+
+    `dp_j/dq_k = a_k x (p_j - o_k)` for a rotational DOF k that is an ancestor of
+    joint j, the unit vector `e_k` for the root translation k < 3, 0 otherwise. Only
+    the non-zero (joint, DOF) pairs, under a quarter of the entries, are computed
+    (component-major); each chunk of output rows is then written once, in order, by
+    one gather from those values and a 0 and a 1.
 
     Args:
-        p: (B, J, 3) joint positions.
-        a, o: (B, n_dof, 3) DOF world axes and origins.
-        ancestor: (J, n_dof) float mask, 1 where DOF k moves joint j.
-        prismatic: (n_dof,) bool.
-
+        q, offsets, rot_dof, rot_axis, level_parents, level_sizes: see `forward_kinematics`.
+        axis_tables: `[col_a, col_b, twist_dof, twist_sign, dof_joint]` for the D
+            rotational DOFs 3.. n_dof-1 (see `dof_axes_cm`; `dof_joint` is the joint,
+            in level order, whose origin the DOF turns about).
+        pair_tables: `[pair_joint, pair_dof, cols, trans_cols]`: the (P,) level-order
+            joint and rotational-DOF index (0-based among the D) of each non-zero pair,
+            the (3 P,) flat output columns `(3 j + c) * n_dof + k` they fill,
+            coordinate-major, and the (3 J,) columns of the root translation's ones.
     Returns:
-        (B, 3J, n_dof), row `3j + c` is coordinate c of joint j.
+        p: (B, J, 3) positions in level order. jac: (B, 3 J, n_dof) with rows in the
+        joint order that `cols` encodes.
     """
-    B, J, _ = p.shape
-    n = a.shape[1]
-    rev = (~prismatic).to(p.dtype)[None, :, None]
-    pri = prismatic.to(p.dtype)[None, :, None]
-    # cross(a, p - o) = (a x p) - (a x o): linear in (p, 1), so all joints and DOFs
-    # come out of one bmm against a (4, 3n) coefficient block per pose.
-    ar = a * rev
-    const = a * pri - torch.cross(ar, o, dim=-1)  # (B, n, 3)
-    ax, ay, az = ar.unbind(-1)
-    zero = torch.zeros_like(ax)
-    cx = torch.stack([zero, -az, ay, const[..., 0]], 1)  # (a x p)_x = ay pz - az py
-    cy = torch.stack([az, zero, -ax, const[..., 1]], 1)
-    cz = torch.stack([-ay, ax, zero, const[..., 2]], 1)
-    coef = torch.stack([cx, cy, cz], 2).reshape(B, 4, 3 * n)  # (B, 4, 3n)
-    ph = torch.cat([p, torch.ones_like(p[..., :1])], -1)  # (B, J, 4)
-    mask = ancestor.to(p.dtype)[None, :, None, :]
-    jac = torch.empty(B, J, 3 * n, dtype=p.dtype, device=p.device)
-    # In blocks that stay in cache: the output is large (B x 3J x n) and the mask
-    # would otherwise cost a second pass through memory.
-    block = 256
-    for s in range(0, B, block):
-        e = min(B, s + block)
-        out = jac[s:e]
-        torch.bmm(ph[s:e], coef[s:e], out=out)
-        out.view(e - s, J, 3, n).mul_(mask)
-    return jac.view(B, 3 * J, n)
+    B, n, J = q.shape[0], q.shape[1], rot_dof.shape[0]
+    source = jacobian_sources(J, n, pair_tables)
+    p_out = torch.empty(B, J, 3, dtype=q.dtype, device=q.device)
+    jac = torch.empty(B, 3 * J * n, dtype=q.dtype, device=q.device)
+    jacobian_chunks(q, offsets, rot_dof, rot_axis, level_parents, level_sizes, axis_tables, pair_tables, source,
+                    p_out, jac, 0, B)
+    return p_out, jac.view(B, 3 * J, n)
 
 
 def jacobian_transpose(

@@ -313,6 +313,7 @@ class PoseGradient(Objective):
             solve `(J_s^T J_s + damping diag(J_s^T J_s)) dq = -J_s^T r` on the stage's
             DOF: the second-order step of Newton boosting, Levenberg-Marquardt damped).
         damping: the Levenberg-Marquardt factor of "gauss_newton".
+        gn_iters: Gauss-Newton steps summed into the target of "gauss_newton".
         target: "full": the residual against the true joints `J(q*)` (Eq. 3 read
             literally); "stage": against `J(q with the stage's DOF set to q*)`, the
             stage's own ground truth `q^{s,*}` of Algorithm 1, line 3 (the other
@@ -324,11 +325,14 @@ class PoseGradient(Objective):
     name = "pose_gradient"
 
     def __init__(self, skeleton: Skeleton, precondition: str = "none", target: str = "full",
-                 damping: float = 0.1) -> None:
+                 damping: float = 0.1, gn_iters: int = 1) -> None:
         super().__init__(skeleton)
         if not damping >= 0:
             raise ValueError(f"damping must be >= 0, got {damping}")
+        if isinstance(gn_iters, bool) or not isinstance(gn_iters, int) or gn_iters < 1:
+            raise ValueError(f"gn_iters must be an integer >= 1, got {gn_iters!r}")
         self.damping = float(damping)
+        self.gn_iters = gn_iters
         if precondition not in PRECONDITIONERS:
             raise ValueError(f"precondition must be one of {PRECONDITIONERS}, got {precondition!r}")
         if target not in TARGETS:
@@ -376,7 +380,11 @@ class PoseGradient(Objective):
         else:
             gt = self.skeleton.joints(state_star, bones) if gt_joints is None else gt_joints
         if self.precondition == "gauss_newton":
-            return self.gauss_newton(state, bones, gt, dims)
+            # several steps follow the arc of a large rotation instead of its tangent
+            total = self.gauss_newton(state, bones, gt, dims)
+            for _ in range(self.gn_iters - 1):
+                total = total + self.gauss_newton(self.apply(state, dims, total), bones, gt, dims)
+            return total
         g = self.gradient(state, bones, gt)[:, dims]
         if self.precondition == "jacobi":
             g = g / self.jacobi_scale(state, bones, dims).clamp_min(1e-8).to(g.dtype)
@@ -430,11 +438,11 @@ class JointPosition(Objective):
 
 
 def make_objective(name: str, skeleton: Skeleton, precondition: str = "none", target: str = "full",
-                   damping: float = 0.1) -> Objective:
-    """The objective called `name` (one of `OBJECTIVES`); `precondition`, `target` and
-    `damping` apply to pose_gradient."""
+                   damping: float = 0.1, gn_iters: int = 1) -> Objective:
+    """The objective called `name` (one of `OBJECTIVES`); `precondition`, `target`,
+    `damping` and `gn_iters` apply to pose_gradient."""
     if name == "pose_gradient":
-        return PoseGradient(skeleton, precondition, target, damping)
+        return PoseGradient(skeleton, precondition, target, damping, gn_iters)
     if name == "euler":
         return EulerResidual(skeleton)
     if name == "joint_position":

@@ -17,6 +17,7 @@ human joint limits. The root uses yaw (y) outermost, so its singularity is at
 
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from typing import Dict, List, Tuple
 
 import torch
@@ -138,6 +139,10 @@ GROUP_JOINTS: Dict[str, List[str]] = {
 }
 
 
+# Poses per parallel part of a Jacobian batch (smaller batches run on one thread).
+PARALLEL_MIN_POSES = 16384
+
+
 class Skeleton(nn.Module):
     """The articulated body: 38 joint coordinates, 24 joints, per-subject `bones`.
 
@@ -204,6 +209,31 @@ class Skeleton(nn.Module):
             for d in range(1, len(self.level_sizes))
         ]
         order_t = torch.tensor(order, dtype=torch.long)
+        lv_of = torch.argsort(order_t)  # public joint -> level-order index
+        # World axis of each rotational DOF (kinematics.dof_axes_cm): column a, column b
+        # and the angle that mixes them; columns are "c * J + j" (level order), then 3J + c
+        # for the world axes (the root's parent).
+        col_a, col_b, twist_dof, twist_sign, axis_joint = [], [], [], [], []
+        for k in range(3, n_dof):
+            jp, slot = int(dof_joint[k]), int(dof_slot[k])
+            jl = int(lv_of[jp])
+            ai, aj, ak = (int(x) for x in rot_axis[jp])
+            par = parents[jp]
+            if slot == 0:
+                ca = ai * n_joint + int(lv_of[par]) if par >= 0 else 3 * n_joint + ai
+                col_a.append(ca), col_b.append(ca), twist_dof.append(n_dof), twist_sign.append(0.0)
+            elif slot == 1:
+                col_a.append(aj * n_joint + jl), col_b.append(ai * n_joint + jl)
+                twist_dof.append(int(rot_dof[jp, 2]))
+                twist_sign.append(1.0 if (aj - ai) % 3 == 1 else -1.0)
+            else:
+                col_a.append(ak * n_joint + jl), col_b.append(ak * n_joint + jl)
+                twist_dof.append(n_dof), twist_sign.append(0.0)
+            axis_joint.append(jl)
+        # Non-zero (joint, rotational DOF) pairs of the Jacobian and the rows they fill.
+        pj, pd = (ancestor[:, 3:] > 0).nonzero(as_tuple=True)  # public joint, DOF - 3
+        pair_cols = torch.cat([(3 * pj + c) * n_dof + pd + 3 for c in range(3)])
+        trans_cols = (torch.arange(3 * n_joint) * n_dof + torch.arange(3).repeat(n_joint))
         lim = torch.tensor([_LIMITS_DEG[n] for n in DOF_NAMES], dtype=torch.float64)
         lim[3:] = torch.deg2rad(lim[3:])
         self.register_buffer("parents", torch.tensor(parents, dtype=torch.long), persistent=False)
@@ -218,6 +248,15 @@ class Skeleton(nn.Module):
         self.register_buffer("offset_w", offset_w.reshape(n_bone, n_joint * 3), persistent=False)
         self.register_buffer("offset_w_lv", offset_w[:, order_t].reshape(n_bone, n_joint * 3), persistent=False)
         self.register_buffer("limits", lim, persistent=False)
+        self.register_buffer("axis_col_a", torch.tensor(col_a), persistent=False)
+        self.register_buffer("axis_col_b", torch.tensor(col_b), persistent=False)
+        self.register_buffer("axis_twist_dof", torch.tensor(twist_dof), persistent=False)
+        self.register_buffer("axis_twist_sign", torch.tensor(twist_sign), persistent=False)
+        self.register_buffer("axis_joint", torch.tensor(axis_joint), persistent=False)
+        self.register_buffer("pair_joint", lv_of[pj].clone(), persistent=False)
+        self.register_buffer("pair_dof", pd.clone(), persistent=False)
+        self.register_buffer("pair_cols", pair_cols, persistent=False)
+        self.register_buffer("trans_cols", trans_cols, persistent=False)
 
     # ----------------------------------------------------------------- constructors
     @classmethod
@@ -289,14 +328,14 @@ class Skeleton(nn.Module):
         b = bones.reshape(-1, bones.shape[-1])
         return (b @ self.offset_w.to(b.dtype)).reshape(b.shape[0], len(self.joint_names), 3)
 
-    def _fk(self, q: Tensor, bones: Tensor, need_axes: bool = True) -> Tuple[Tensor, Tensor, Tensor]:
-        """FK in level order: R (B,J,3,3), p (B,J,3), slot axes (B,J,3,3)."""
+    def _offsets_lv(self, q: Tensor, bones: Tensor) -> Tensor:
+        """(B or 1, J, 3) joint offsets in level order, in q's dtype."""
         self._check(q, bones)
         b = bones.to(q.dtype).reshape(-1, bones.shape[-1])
-        off = (b @ self.offset_w_lv.to(q.dtype)).reshape(b.shape[0], len(self.joint_names), 3)
-        return K.forward_kinematics(
-            q, off, self.rot_dof, self.rot_axis, self.level_parents, self.level_sizes, need_axes
-        )
+        return (b @ self.offset_w_lv.to(q.dtype)).reshape(b.shape[0], len(self.joint_names), 3)
+
+    def _axis_tables(self, dtype: torch.dtype) -> List[Tensor]:
+        return [self.axis_col_a, self.axis_col_b, self.axis_twist_dof, self.axis_twist_sign.to(dtype)]
 
     @torch.jit.export
     def frames(self, q: Tensor, bones: Tensor) -> Tuple[Tensor, Tensor]:
@@ -309,13 +348,16 @@ class Skeleton(nn.Module):
         Returns:
             R: (B, J, 3, 3) world rotations. p: (B, J, 3) world positions, metres.
         """
-        R, p, _ = self._fk(q, bones, False)
+        R, p, _ = K.forward_kinematics(q, self._offsets_lv(q, bones), self.rot_dof, self.rot_axis,
+                                       self.level_parents, self.level_sizes, True)
         return R.index_select(1, self.to_public), p.index_select(1, self.to_public)
 
     @torch.jit.export
     def joints(self, q: Tensor, bones: Tensor) -> Tensor:
         """Joint positions `J(q)`: (B, J, 3) metres, for q (B, 38)."""
-        return self._fk(q, bones, False)[1].index_select(1, self.to_public)
+        _, p, _ = K.forward_kinematics(q, self._offsets_lv(q, bones), self.rot_dof, self.rot_axis,
+                                       self.level_parents, self.level_sizes, False)
+        return p.index_select(1, self.to_public)
 
     @torch.jit.export
     def kinematics(self, q: Tensor, bones: Tensor) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -329,31 +371,65 @@ class Skeleton(nn.Module):
             a: (B, 38, 3) world axis of each DOF (world x, y, z for the root
             translation). o: (B, 38, 3) world origin of each DOF.
         """
-        R_lv, p_lv, axes = self._fk(q, bones)
-        a = axes[:, self.dof_joint_lv, self.dof_slot]
+        R_lv, p_lv, a = K.forward_kinematics(q, self._offsets_lv(q, bones), self.rot_dof, self.rot_axis,
+                                             self.level_parents, self.level_sizes, True,
+                                             self._axis_tables(q.dtype))
         eye = torch.eye(3, dtype=q.dtype, device=q.device).expand(q.shape[0], 3, 3)
-        a = torch.cat([eye, a[:, 3:]], 1)
-        return (R_lv.index_select(1, self.to_public), p_lv.index_select(1, self.to_public), a,
-                p_lv[:, self.dof_joint_lv])
+        return (R_lv.index_select(1, self.to_public), p_lv.index_select(1, self.to_public),
+                torch.cat([eye, a], 1), p_lv[:, self.dof_joint_lv])
 
     @torch.jit.export
-    def jacobian(self, q: Tensor, bones: Tensor) -> Tensor:
-        """Analytic geometric Jacobian `dJ/dq`.
+    def joints_and_jacobian(self, q: Tensor, bones: Tensor) -> Tuple[Tensor, Tensor]:
+        """`joints` and the analytic geometric Jacobian `dJ/dq` from one FK pass.
 
         Args:
             q: (B, 38). bones: (n_bones,) or (B, n_bones).
 
         Returns:
-            (B, 3J, 38); row `3j + c` is coordinate c of joint j.
+            joints: (B, J, 3). jacobian: (B, 3J, 38); row `3j + c` is coordinate c of joint j.
         """
-        _, p, a, o = self.kinematics(q, bones)
-        return K.geometric_jacobian(p, a, o, self.ancestor, self.prismatic)
+        tables = self._axis_tables(q.dtype) + [self.axis_joint]
+        pairs = [self.pair_joint, self.pair_dof, self.pair_cols, self.trans_cols]
+        off = self._offsets_lv(q, bones)
+        if torch.jit.is_scripting():
+            p, jac = K.joints_and_jacobian(q, off, self.rot_dof, self.rot_axis, self.level_parents,
+                                           self.level_sizes, tables, pairs)
+        else:
+            p, jac = self._joints_and_jacobian_threads(q, off, tables, pairs)
+        return p.index_select(1, self.to_public), jac
+
+    @torch.jit.unused
+    def _joints_and_jacobian_threads(self, q: Tensor, off: Tensor, tables: List[Tensor], pairs: List[Tensor]
+                                     ) -> Tuple[Tensor, Tensor]:
+        """Eager `kinematics.joints_and_jacobian` with a big batch split over the intra-op
+        threads: each part runs on a Python thread with single-threaded ops (torch releases
+        the GIL inside every op), which beats OpenMP on ops of a few thousand elements."""
+        n_tasks = max(1, min(torch.get_num_threads(), q.shape[0] // PARALLEL_MIN_POSES))
+        if n_tasks == 1:
+            return K.joints_and_jacobian(q, off, self.rot_dof, self.rot_axis, self.level_parents,
+                                         self.level_sizes, tables, pairs)
+        B, n, J = q.shape[0], q.shape[1], len(self.joint_names)
+        source = K.jacobian_sources(J, n, pairs)
+        p = torch.empty(B, J, 3, dtype=q.dtype, device=q.device)
+        jac = torch.empty(B, 3 * J * n, dtype=q.dtype, device=q.device)
+        bounds = [B * t // n_tasks for t in range(n_tasks + 1)]
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)  # no nested OpenMP teams inside the parts
+        try:
+            with ThreadPoolExecutor(n_tasks) as pool:
+                done = [pool.submit(K.jacobian_chunks, q, off, self.rot_dof, self.rot_axis, self.level_parents,
+                                    self.level_sizes, tables, pairs, source, p, jac, bounds[t], bounds[t + 1])
+                        for t in range(n_tasks)]
+                for f in done:
+                    f.result()
+        finally:
+            torch.set_num_threads(threads)
+        return p, jac.view(B, 3 * J, n)
 
     @torch.jit.export
-    def joints_and_jacobian(self, q: Tensor, bones: Tensor) -> Tuple[Tensor, Tensor]:
-        """`joints` and `jacobian` from one FK pass: (B, J, 3), (B, 3J, 38)."""
-        _, p, a, o = self.kinematics(q, bones)
-        return p, K.geometric_jacobian(p, a, o, self.ancestor, self.prismatic)
+    def jacobian(self, q: Tensor, bones: Tensor) -> Tensor:
+        """Analytic geometric Jacobian `dJ/dq`: (B, 3J, 38) for q (B, 38)."""
+        return self.joints_and_jacobian(q, bones)[1]
 
     @torch.jit.export
     def jacobian_t(self, q: Tensor, bones: Tensor, residual: Tensor) -> Tensor:

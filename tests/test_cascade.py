@@ -79,6 +79,12 @@ def test_config_validation_names_the_key():
         CascadeConfig.from_dict({"n_stages": 3})
     with pytest.raises(ValueError, match="root_stages"):
         CascadeConfig(root_stages=0, torso_stages=0, limb_stages=0)
+    with pytest.raises(ValueError, match="target_weight"):
+        CascadeConfig(target_weight="std")
+    with pytest.raises(ValueError, match="state_update"):
+        CascadeConfig(state_update="oof")
+    with pytest.raises(ValueError, match="gn_iters"):
+        CascadeConfig(gn_iters=0)
 
 
 def test_stage_order_is_algorithm_2():
@@ -244,6 +250,35 @@ def test_stage_line_search_variant(data):
         _cfg(feature_mode="ratio")
     with pytest.raises(ValueError, match="line_search_loss"):
         _cfg(line_search_loss="both")
+
+
+@pytest.mark.parametrize("objective", ["pose_gradient", "euler"])
+def test_joint_metric_weights_and_out_of_bag_updates(data, objective):
+    """The learner sees targets scaled by the joint metric, the model predicts in the
+    original units, and out-of-bag updates keep the loss monotone."""
+    train, val = data
+    cfg = _cfg(objective=objective, target_weight="joint_metric", state_update="oob", root_stages=1,
+               torso_stages=1, limb_stages=0, gn_iters=2)
+    fitter = CascadeFitter(cfg, _learner(), train, val)
+    dims = torch.tensor(fitter.objective.dims("root"))
+    w = fitter._target_weight(fitter._train, dims)
+    assert w.shape == (dims.numel(),) and bool((w > 0).all())
+    assert w[:3].max() > w[3:].max()  # a metre of root translation moves the joints more than a radian
+    logs = [fitter.fit_stage() for _ in range(fitter.n_stages)]
+    for l in logs:
+        assert l["loss_after"] <= l["loss_before"]
+    model = fitter.model.eval()
+    _, J = model(val.depth, val.bones)
+    assert torch.allclose(J, fitter.joints("val"), atol=1e-5)
+    assert logs[-1]["val"]["mean_joint_error_cm"] < fitter._errors(
+        CascadeFitter(cfg, _learner(), train, val)._val)["mean_joint_error_cm"]
+
+
+def test_oob_needs_a_bootstrap_forest(data):
+    train, _ = data
+    fitter = CascadeFitter(_cfg(state_update="oob"), LinearLearner(), train)
+    with pytest.raises(ValueError, match="fit_oob"):
+        fitter.fit_stage()
 
 
 def test_compact_training_set_and_linear_learner(data):

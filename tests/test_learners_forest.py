@@ -250,6 +250,31 @@ def test_fit_forest_deterministic_and_matches_sklearn():
     assert np.abs(rf(torch.from_numpy(x)).double().numpy() - ref.predict(x)).max() <= 1e-6
 
 
+def test_oob_predictions_match_sklearn():
+    x, y = _data(600, 3, seed=12)
+    flat, oob = fit_forest(x, y, kind="random", n_trees=12, max_depth=6, seed=3, return_oob=True)
+    ref = RandomForestRegressor(n_estimators=12, max_depth=6, random_state=3, oob_score=True).fit(x, y)
+    seen = np.zeros((len(ref.estimators_), x.shape[0]), dtype=bool)
+    for t, rows in enumerate(ref.estimators_samples_):
+        seen[t, rows] = True
+    never = seen.all(0)  # in every bootstrap sample: we fall back to the full forest
+    assert np.abs(oob.double().numpy() - ref.oob_prediction_)[~never].max() <= 1e-5
+    assert np.abs(oob.double().numpy()[never] - ref.predict(x[never])).max(initial=0.0) <= 1e-5
+    # the trees are the same as without return_oob
+    assert torch.equal(flat(torch.from_numpy(x)), fit_forest(x, y, kind="random", n_trees=12, max_depth=6,
+                                                              seed=3)(torch.from_numpy(x)))
+    with pytest.raises(ForestError, match="bootstrap"):
+        fit_forest(x, y, kind="extra", n_trees=2, return_oob=True)
+
+
+def test_scale_outputs():
+    x, y = _data(200, 3, seed=13)
+    ff = fit_forest(x, y, n_trees=3, max_depth=4, seed=0)
+    before = ff(torch.from_numpy(x))
+    s = torch.tensor([2.0, 0.5, -1.0])
+    assert torch.allclose(ff.scale_outputs_(s)(torch.from_numpy(x)), before * s, atol=1e-6)
+
+
 @pytest.mark.parametrize(
     "kwargs, key",
     [

@@ -133,3 +133,27 @@ def test_bad_shapes_raise(sk: Skeleton) -> None:
         sk.joints(torch.zeros(2, 38), bones.expand(3, -1))
     with pytest.raises(KeyError, match="unknown bone"):
         sk.bone_index("tail_length")
+
+
+def test_chunked_and_threaded_paths_agree(sk: Skeleton) -> None:
+    """Many poses cross chunk boundaries and, with 2 threads, run in parallel parts;
+    every pose must come out as if it were alone."""
+    from cascade_torch.skeleton import PARALLEL_MIN_POSES
+
+    n = 2 * PARALLEL_MIN_POSES + 37
+    q = _random_poses(sk, n, seed=8).float()
+    bones = _random_bones(sk, n).float()
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        p2, j2 = sk.joints_and_jacobian(q, bones)
+        assert torch.get_num_threads() == 2  # restored after the threaded parts
+        torch.set_num_threads(1)
+        p1, j1 = sk.joints_and_jacobian(q, bones)
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(p1, p2) and torch.equal(j1, j2)
+    idx = torch.tensor([0, 1023, 1024, PARALLEL_MIN_POSES, n - 1])
+    p_ref, j_ref = sk.joints_and_jacobian(q[idx], bones[idx])
+    assert torch.allclose(p1[idx], p_ref, atol=1e-6) and torch.allclose(j1[idx], j_ref, atol=1e-6)
+    assert torch.allclose(p1, sk.joints(q, bones), atol=1e-6)

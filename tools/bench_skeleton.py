@@ -3,16 +3,25 @@
 Usage: python tools/bench_skeleton.py [--n 200000] [--repeats 5] [--threads 2]
 Prints one JSON line: medians in seconds for FK, FK+Jacobian and FK+J^T r, and
 pytorch-kinematics' own FK on a subset (scaled to n) for comparison.
+
+The Jacobian of 200 K poses is 2.2 GB of fresh memory per call, and faulting in
+its 4 KB pages costs as much as computing it. PyTorch's allocator backs large
+tensors with transparent huge pages when THP_MEM_ALLOC_ENABLE=1 is set before
+torch is imported; this script sets it unless the caller chose (set it to 0 to
+compare). The JSON line records the value used.
 """
 
 import argparse
 import json
+import os
 import statistics
 import time
 
-import torch
+os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")  # read once, at torch's first allocation
 
-from cascade_torch.skeleton import Skeleton
+import torch  # noqa: E402
+
+from cascade_torch.skeleton import Skeleton  # noqa: E402
 
 
 def _median_time(fn, repeats: int) -> float:
@@ -49,7 +58,7 @@ def main() -> None:
         th = q[: args.pk_subset, [sk.dof_names.index(n) for n in names]]
         t_pk = _median_time(lambda: chain.forward_kinematics(th), max(1, args.repeats // 2))
     print(json.dumps({
-        "n_poses": args.n, "threads": args.threads,
+        "n_poses": args.n, "threads": args.threads, "thp_mem_alloc": os.environ["THP_MEM_ALLOC_ENABLE"],
         "fk_s": round(t_fk, 4), "fk_plus_jacobian_s": round(t_jac, 4),
         "fk_plus_jacobian_transpose_s": round(t_jt, 4),
         "pytorch_kinematics_fk_s_scaled": round(t_pk * args.n / args.pk_subset, 3),

@@ -29,6 +29,7 @@ __all__ = [
     "FlatForest",
     "ForestLearner",
     "fit_forest",
+    "oob_predictions",
     "floor_to_float32",
     "block_leaf_ids_matmul",
     "block_leaf_ids_walk",
@@ -561,6 +562,13 @@ class FlatForest(nn.Module):
         return values.view(x.size(0), self.n_trees, self.out_dim).mean(1)
 
     @torch.jit.export
+    @torch.jit.unused
+    def scale_outputs_(self, scale: Tensor) -> "FlatForest":
+        """Multiply every output column by ``scale`` (D,) in place (a fit on rescaled targets)."""
+        with torch.no_grad():
+            self.leaf_value.mul_(scale.to(self.leaf_value.dtype)[None, :])
+        return self
+
     def leaf_ids(self, x: Tensor) -> Tensor:
         """Row of ``leaf_value`` reached in every tree.
 
@@ -703,7 +711,8 @@ def fit_forest(
     seed: int = 0,
     leaf_dtype: Union[torch.dtype, str] = torch.float32,
     block_depth: Optional[int] = None,
-) -> FlatForest:
+    return_oob: bool = False,
+) -> Union[FlatForest, Tuple[FlatForest, Tensor]]:
     """Fit scikit-learn's multi-output forest and convert it to a ``FlatForest``.
 
     Args:
@@ -723,9 +732,12 @@ def fit_forest(
         seed: random_state; the same seed gives identical buffers.
         leaf_dtype: torch.float32 or torch.float16 (or their names) for the leaf values.
         block_depth: see ``FlatForest``.
+        return_oob: also return the out-of-bag predictions of the training rows
+            (``oob_predictions``); needs bootstrap.
 
     Returns:
-        The fitted FlatForest; ``forward`` (B, F) -> (B, D).
+        The fitted FlatForest (``forward`` (B, F) -> (B, D)), and with ``return_oob``
+        the (N, D) float32 out-of-bag predictions.
     """
     _check_choice("kind", kind, KINDS)
     _check_int("n_trees", n_trees, 1)
@@ -768,7 +780,42 @@ def fit_forest(
         random_state=int(seed),
     )
     est.fit(x, y)
-    return FlatForest.from_sklearn(est, leaf_dtype=leaf_dtype, block_depth=block_depth)
+    flat = FlatForest.from_sklearn(est, leaf_dtype=leaf_dtype, block_depth=block_depth)
+    if not return_oob:
+        return flat
+    if not use_bootstrap:
+        raise ForestError(f"out-of-bag predictions need bootstrap=True (kind={kind!r}, bootstrap={bootstrap!r})")
+    return flat, torch.from_numpy(oob_predictions(est, x)).float()
+
+
+def oob_predictions(estimator: Any, X: np.ndarray) -> np.ndarray:
+    """Each training row predicted by only the trees whose bootstrap sample left it out.
+
+    This is what the forest does on frames it has not seen, so a cascade that moves its
+    training poses with these predictions keeps them distributed like the test poses
+    (in-sample predictions of deep trees are nearly exact and would not be). A row that
+    every tree drew (probability ``0.632**n_trees``) gets the full forest's prediction.
+
+    Args:
+        estimator: a fitted bootstrap ``RandomForestRegressor`` / ``ExtraTreesRegressor``.
+        X: (N, F) float32, the rows it was fitted on, in the same order.
+
+    Returns:
+        (N, D) float64.
+    """
+    n = X.shape[0]
+    total = np.zeros((n, estimator.n_outputs_))
+    count = np.zeros(n)
+    for tree, inbag in zip(estimator.estimators_, estimator.estimators_samples_):
+        out = np.ones(n, dtype=bool)
+        out[inbag] = False
+        total[out] += tree.predict(X[out]).reshape(-1, estimator.n_outputs_)
+        count[out] += 1
+    never = count == 0
+    if never.any():
+        total[never] = estimator.predict(X[never]).reshape(-1, estimator.n_outputs_)
+        count[never] = 1
+    return total / count[:, None]
 
 
 @dataclass
@@ -807,11 +854,20 @@ class ForestLearner:
     def fit(self, X: Union[np.ndarray, Tensor], Y: Union[np.ndarray, Tensor], seed: Optional[int] = None
             ) -> FlatForest:
         """Fit on (N, F) features and (N, D) targets; ``seed`` overrides the configured seed (e.g. per stage)."""
+        return self._fit(X, Y, seed, False)
+
+    def fit_oob(self, X: Union[np.ndarray, Tensor], Y: Union[np.ndarray, Tensor], seed: Optional[int] = None
+                ) -> Tuple[FlatForest, Tensor]:
+        """Like ``fit``, plus the (N, D) out-of-bag predictions of the rows of X (see ``oob_predictions``)."""
+        return self._fit(X, Y, seed, True)
+
+    def _fit(self, X: Union[np.ndarray, Tensor], Y: Union[np.ndarray, Tensor], seed: Optional[int],
+             return_oob: bool) -> Any:
         return fit_forest(
             X, Y, kind=self.kind, n_trees=self.n_trees, max_depth=self.max_depth, max_features=self.max_features,
             min_samples_leaf=self.min_samples_leaf, bootstrap=self.bootstrap, max_samples=self.max_samples,
             n_jobs=self.n_jobs, seed=self.seed if seed is None else seed, leaf_dtype=self.leaf_dtype,
-            block_depth=self.block_depth,
+            block_depth=self.block_depth, return_oob=return_oob,
         )
 
 

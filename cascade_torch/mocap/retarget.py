@@ -27,7 +27,6 @@ from typing import Dict, List, Optional, Sequence, Tuple, Union
 import numpy as np
 import torch
 
-from .. import kinematics as K
 from ..skeleton import _CLAV_DROP, DEFAULT_LENGTHS, DEFAULT_RADII, LENGTH_NAMES, Skeleton
 from .motion import Motion
 
@@ -366,8 +365,8 @@ def _residuals(
     position, and twist markers `0.1 R_j u_j` against their targets.
     """
     T = q.shape[0]
-    R, p, a_w, o_w = sk.kinematics(q, bones)
-    jac = K.geometric_jacobian(p, a_w, o_w, sk.ancestor, sk.prismatic).view(T, -1, 3, 38)
+    R, p, a_w, _ = sk.kinematics(q, bones)
+    jac = sk.jacobian(q, bones).view(T, -1, 3, 38)
     a, b = pairs
     r_dir = (p[:, b] - p[:, a]) - tgt["dir"]  # (T, P, 3)
     j_dir = jac[:, b] - jac[:, a]

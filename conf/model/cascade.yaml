@@ -18,6 +18,13 @@ cascade:
   # "gauss_newton" (per-frame damped Gauss-Newton step: better conditioned, measured
   # best), "jacobi", or "none" (the raw gradient of Eq. 3, the paper verbatim).
   precondition: gauss_newton
+  # "joint_metric": scale each target column by how far a unit of its DOF moves the
+  # joints before fitting (measured: 12.3 -> 10.9 cm pose_gradient, 8.0 cm euler on the
+  # shared mocap at 2/3/2 stages); "none": raw units, the paper verbatim.
+  target_weight: joint_metric
+  # "in_sample" (Algorithm 1) or "oob": move the training poses with out-of-bag
+  # predictions (what the forest does on unseen frames).
+  state_update: in_sample
   # Frames the learner is fitted on per stage (seeded subset; line search uses all); null = all.
   max_train_samples: null
   line_search_beta0: 1.0
