@@ -125,8 +125,8 @@ class CascadeConfig:
     target: str = "stage"
     max_train_samples: Optional[int] = None
     line_search_loss: str = "full"
-    gn_damping: float = 0.1
-    gn_iters: int = 1
+    gn_damping: float = 0.01
+    gn_iters: int = 5
     line_search_beta0: float = 1.0
     line_search_rel_tol: float = 1e-3
     init_bandwidth: float = 0.1

@@ -5,7 +5,7 @@ as tensors, so the same code serves the `Skeleton` module and training on 200 K 
 at once. The work is done *component-major*: a pose batch is held as `(..., B)` with
 the batch last, so every rotation entry, coordinate and angle is one contiguous
 vector of B values and each step of FK or the Jacobian is a handful of elementwise
-ops over long vectors (no 3x3 matmuls of tiny matrices, no strided writes). World
+ops over long vectors (no 3x3 matmuls of tiny matrices). World
 transforms are composed one tree level at a time (all joints of a level at once),
 and the batch is cut into chunks that stay in cache. The batch-major functions
 (`forward_kinematics`, `joints_and_jacobian`) wrap this for callers. Everything is
@@ -19,10 +19,9 @@ import torch
 from torch import Tensor
 
 # Poses per chunk: big enough that op overhead vanishes, small enough that a chunk's
-# intermediates (a few MB) stay in cache.
+# intermediates (a few MB; 11 MB of Jacobian rows) stay in cache. Measured best of
+# 256-4096 with tools/bench_skeleton.py.
 CHUNK = 1024
-# The Jacobian's chunk also holds (chunk, 3 J n_dof) outputs: keep it near L2's size.
-JAC_CHUNK = 1024
 
 
 def _with_zero_row(q: Tensor) -> Tensor:
@@ -220,7 +219,7 @@ def jacobian_chunks(
     jac: Tensor,
     start: int,
     stop: int,
-    chunk: int = JAC_CHUNK,
+    chunk: int = CHUNK,
 ) -> int:
     """Fill rows `start:stop` of `p_out` (B, J, 3) and `jac` (B, 3 J n) (see
     `joints_and_jacobian`), chunk by chunk; returns the number of poses done."""

@@ -38,6 +38,11 @@ TARGETS: Tuple[str, ...] = ("full", "stage")
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0  # 0.618...
 
 
+# Levenberg floor of the damped Gauss-Newton preconditioner, relative to the mean
+# curvature of the stage's DOF in a frame: the system is H + damping (diag H + floor).
+GN_FLOOR = 1.0
+
+
 class LineSearchError(ValueError):
     """Bad line-search settings."""
 
@@ -310,8 +315,9 @@ class PoseGradient(Objective):
         skeleton: the skeleton.
         precondition: "none" (the paper), "jacobi" (divide each DOF's gradient by
             the batch mean of its `diag(J^T J)` entry) or "gauss_newton" (per frame,
-            solve `(J_s^T J_s + damping diag(J_s^T J_s)) dq = -J_s^T r` on the stage's
-            DOF: the second-order step of Newton boosting, Levenberg-Marquardt damped).
+            solve `(H + damping (diag(H) + mean(diag H) I)) dq = -J_s^T r`, H =
+            J_s^T J_s, on the stage's DOF: the second-order step of Newton boosting,
+            Levenberg-Marquardt damped).
         damping: the Levenberg-Marquardt factor of "gauss_newton".
         gn_iters: Gauss-Newton steps summed into the target of "gauss_newton".
         target: "full": the residual against the true joints `J(q*)` (Eq. 3 read
@@ -367,7 +373,11 @@ class PoseGradient(Objective):
             Js = jac[:, :, dims].double()  # (b, 3J, D)
             H = Js.transpose(1, 2) @ Js
             d = torch.diagonal(H, dim1=1, dim2=2)
-            H = H + torch.diag_embed(self.damping * d + 1e-9)
+            # Marquardt's term scales with each DOF's own curvature, which is ~0 for a DOF the
+            # joints cannot see (a head or a straight arm twisting about its own axis): the
+            # Levenberg floor keeps those steps ~0 instead of noise divided by ~0.
+            floor = GN_FLOOR * d.mean(1, keepdim=True)
+            H = H + torch.diag_embed(self.damping * (d + floor) + 1e-12)
             out[s: s + chunk] = torch.linalg.solve(H, -(Js.transpose(1, 2) @ r)).squeeze(-1).to(state.dtype)
         return out
 

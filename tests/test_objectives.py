@@ -78,7 +78,8 @@ def test_gauss_newton_target(skel):
     jac = skel.jacobian(q, bones)[:, :, dims]
     r = (skel.joints(q, bones) - skel.joints(q_star2, bones)).reshape(3, -1, 1)
     H = jac.transpose(1, 2) @ jac
-    H = H + torch.diag_embed(0.1 * torch.diagonal(H, dim1=1, dim2=2) + 1e-9)
+    d = torch.diagonal(H, dim1=1, dim2=2)
+    H = H + torch.diag_embed(0.1 * (d + d.mean(1, keepdim=True)))
     assert torch.allclose(y, torch.linalg.solve(H, -jac.transpose(1, 2) @ r).squeeze(-1), rtol=1e-8)
     with pytest.raises(ValueError, match="target"):
         PoseGradient(skel, target="global")
@@ -211,3 +212,23 @@ def test_apply_moves_only_dims(skel):
     dims = torch.tensor([1, 7])
     out = obj.apply(q, dims, torch.ones(2, 2))
     assert out[:, [1, 7]].eq(1).all() and out.sum() == 4 and q.sum() == 0
+
+
+def test_gauss_newton_ignores_dof_the_joints_cannot_see(skel):
+    """The head's twist moves no joint (both head joints lie on its axis): its
+    Gauss-Newton step must stay ~0, not noise divided by a zero curvature, while the
+    observable DOF are recovered."""
+    q, _ = _poses(skel, 8, 4)
+    head_ry = skel.dof_names.index("head_ry")
+    q[:, [skel.dof_names.index("head_rx"), skel.dof_names.index("head_rz")]] = 0.0  # head_end on the axis
+    q_star = q.clone()
+    q_star[:, head_ry] += 0.5
+    q_star[:, skel.dof_names.index("upperback_rx")] += 0.1
+    bones = skel.default_bones().double()
+    dims = torch.tensor(skel.groups["torso"])
+    obj = PoseGradient(skel, precondition="gauss_newton", target="stage", damping=0.01, gn_iters=5)
+    y = obj.target(q, q_star, bones, dims)
+    col = dims.tolist().index(head_ry)
+    assert y[:, col].abs().max() < 1e-3
+    ub = dims.tolist().index(skel.dof_names.index("upperback_rx"))
+    assert torch.allclose(y[:, ub], torch.full((8,), 0.1, dtype=y.dtype), atol=0.015)  # damped: a bit short

@@ -7,7 +7,7 @@ defaults:
   - override /data: procedural
   - override /camera: half_res
   - override /learner: forest_small
-  - override /model/stages: s3_5_3
+  - override /model/stages: s5_10_5
 
 data:
   max_frames: 3000

@@ -18,6 +18,10 @@ cascade:
   # "gauss_newton" (per-frame damped Gauss-Newton step: better conditioned, measured
   # best), "jacobi", or "none" (the raw gradient of Eq. 3, the paper verbatim).
   precondition: gauss_newton
+  # Damped Gauss-Newton steps summed into each target and their Levenberg-Marquardt
+  # damping (measured on the shared mocap at 2/3/2 stages: 5 steps at 0.01 beat 1 at 0.1).
+  gn_iters: 5
+  gn_damping: 0.01
   # "joint_metric": scale each target column by how far a unit of its DOF moves the
   # joints before fitting (measured: 12.3 -> 10.9 cm pose_gradient, 8.0 cm euler on the
   # shared mocap at 2/3/2 stages); "none": raw units, the paper verbatim.
