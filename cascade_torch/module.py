@@ -568,20 +568,29 @@ class CascadeModule:
 class _ReportingLearner:
     """The learner, reporting to the progress bar when a stage's forest fit starts and ends.
 
-    It only forwards `fit(X, Y, seed=...)`; results are the wrapped learner's own.
+    It forwards `fit(X, Y, seed=...)` and, when the learner has it, `fit_oob`; results
+    are the wrapped learner's own.
     """
 
     def __init__(self, learner: Any, report: Callable[[str, int, int], None]) -> None:
         self.learner = learner
         self.report = report
+        if hasattr(learner, "fit_oob"):
+            self.fit_oob = self._fit_oob
+
+    def _reported(self, fit: Callable[[], Any], X: Tensor, Y: Tensor) -> Any:
+        self.report(f"fit {type(self.learner).__name__} on {X.shape[0]}x{X.shape[1]} -> {Y.shape[1]}", 1, 3)
+        out = fit()
+        self.report("line search + validation", 2, 3)
+        return out
 
     def fit(self, X: Tensor, Y: Tensor, seed: int = 0):
         from .cascade import _fit_learner
 
-        self.report(f"fit {type(self.learner).__name__} on {X.shape[0]}x{X.shape[1]} -> {Y.shape[1]}", 1, 3)
-        reg = _fit_learner(self.learner, X, Y, seed)
-        self.report("line search + validation", 2, 3)
-        return reg
+        return self._reported(lambda: _fit_learner(self.learner, X, Y, seed), X, Y)
+
+    def _fit_oob(self, X: Tensor, Y: Tensor, seed: int = 0):
+        return self._reported(lambda: self.learner.fit_oob(X, Y, seed=seed), X, Y)
 
 
 def normalise_stage_logs(logs: Mapping[str, Any]) -> Dict[str, Any]:

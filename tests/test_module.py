@@ -183,3 +183,16 @@ def test_normalise_stage_logs_and_thresholds():
     assert out["train_error_cm_by_group"] == {"torso": 7.0, "root": 3.0}
     assert out["time_fit_s"] == 1.5 and out["n_features"] == 24 and "train" not in out
     assert thresholds_from({"start": 0, "stop": 1, "step": 0.25}) == [0.0, 0.25, 0.5, 0.75, 1.0]
+
+
+def test_reporting_learner_forwards_out_of_bag_fits():
+    from cascade_torch.cascade import LinearLearner
+    from cascade_torch.learners.forest import ForestLearner
+    from cascade_torch.module import _ReportingLearner
+
+    seen = []
+    x, y = torch.randn(64, 5), torch.randn(64, 2)
+    wrapped = _ReportingLearner(ForestLearner(n_trees=3, max_depth=3, n_jobs=1), lambda *a: seen.append(a))
+    reg, oob = wrapped.fit_oob(x, y, seed=1)
+    assert oob.shape == (64, 2) and reg(x).shape == (64, 2) and len(seen) == 2
+    assert not hasattr(_ReportingLearner(LinearLearner(), lambda *a: None), "fit_oob")
