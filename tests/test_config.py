@@ -14,6 +14,7 @@ from cascade_torch.config import (
     validate_evaluate_config,
     validate_train_config,
 )
+from cascade_torch.mocap import default_data_dir
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")
 
@@ -30,11 +31,23 @@ def _eval_cfg(tmp_path, *overrides):
                                               *overrides])
 
 
-def test_the_experiments_compose_and_validate(tmp_path):
-    for exp in ("quick", "depth15", "no_kinematic", "euler"):
-        with initialize_config_dir(config_dir=CONF, version_base="1.3"):
-            cfg = compose("train", overrides=[f"paths.root_dir={tmp_path}", f"paths.output_dir={tmp_path}/r",
-                                              f"+exp={exp}"])
+def _compose_exp(tmp_path, exp):
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        return compose("train", overrides=[f"paths.root_dir={tmp_path}", f"paths.output_dir={tmp_path}/r",
+                                           f"+exp={exp}"])
+
+
+def test_the_quick_experiment_composes_and_validates(tmp_path):
+    cfg = _compose_exp(tmp_path, "quick")
+    assert validate_train_config(cfg) is None
+    assert cfg.data.source.kind == "procedural"
+
+
+@pytest.mark.skipif(default_data_dir() is None,
+                    reason="shared mocap data not found: set CASCADE_MOCAP_DIR or provide <repo>/../shared/data")
+def test_the_mocap_experiments_compose_and_validate(tmp_path):
+    for exp in ("depth15", "no_kinematic", "euler"):
+        cfg = _compose_exp(tmp_path, exp)
         assert validate_train_config(cfg) is None
     assert cfg.model.cascade.objective == "euler" and cfg.learner.max_depth == 15
     assert (cfg.model.cascade.root_stages, cfg.model.cascade.torso_stages, cfg.model.cascade.limb_stages) == (5, 10, 5)
