@@ -777,7 +777,8 @@ class CascadeFitter:
         if cfg.state_update == "oob":
             if not hasattr(self.learner, "fit_oob"):
                 raise ValueError(f"CascadeConfig.state_update='oob' needs a learner with fit_oob (a bootstrap "
-                                 f"forest); {type(self.learner).__name__} has none")
+                                 f"forest); {type(self.learner).__name__} has none: set state_update='in_sample' "
+                                 f"(model.cascade.state_update=in_sample)")
             reg, oob = self.learner.fit_oob(Xf, Yf, seed=seed)
         else:
             reg = _fit_learner(self.learner, Xf, Yf, seed)

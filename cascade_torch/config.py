@@ -196,6 +196,14 @@ def check_cascade(cfg: Any, prefix: str = "model.cascade") -> None:
     _num(cfg, f"{p}.probe_radius", 0.0, 5.0, lo_open=True, unit=" metres")
     _num(cfg, f"{p}.unary_fraction", 0.0, 1.0)
     _int(cfg, f"{p}.seed", 0, 2**32 - 1, nullable=True)
+    if _get(cfg, f"{p}.state_update", None) == "oob":
+        target = str(_get(cfg, "learner._target_", ""))
+        bootstrap = _get(cfg, "learner.bootstrap", None)
+        kind = _get(cfg, "learner.kind", "random")
+        if not target.endswith("ForestLearner") or bootstrap is False or (kind == "extra" and not bootstrap):
+            raise ConfigError(f"{p}.state_update", "'oob' needs a bootstrap forest (learner: forest with "
+                              f"kind=random or bootstrap=true), got learner {target or '?'} kind={kind} "
+                              f"bootstrap={bootstrap}; set {p}.state_update=in_sample")
 
 
 def _mocap_paths(cfg: Any) -> None:

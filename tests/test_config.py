@@ -46,7 +46,7 @@ def test_the_quick_experiment_composes_and_validates(tmp_path):
 @pytest.mark.skipif(default_data_dir() is None,
                     reason="shared mocap data not found: set CASCADE_MOCAP_DIR or provide <repo>/../shared/data")
 def test_the_mocap_experiments_compose_and_validate(tmp_path):
-    for exp in ("depth15", "no_kinematic", "euler"):
+    for exp in ("mocap20k", "depth15", "no_kinematic", "euler"):
         cfg = _compose_exp(tmp_path, exp)
         assert validate_train_config(cfg) is None
     assert cfg.model.cascade.objective == "euler" and cfg.learner.max_depth == 15
@@ -69,10 +69,11 @@ def test_the_mocap_experiments_compose_and_validate(tmp_path):
     ("data.protocol=by_subject", "data.protocol"),
     ("camera.fx=-5", "camera.fx"),
     ("trainer.max_stages=-2", "trainer.max_stages"),
+    ("learner.kind=extra model.cascade.state_update=oob", "model.cascade.state_update"),
     ("trainer.callbacks.early_stopping.patience=0", "trainer.callbacks.early_stopping.patience"),
 ])
 def test_bad_values_name_their_key(tmp_path, override, key):
-    cfg = _train_cfg(tmp_path, override)
+    cfg = _train_cfg(tmp_path, *override.split())
     with pytest.raises(ConfigError) as e:
         validate_train_config(cfg)
     assert e.value.key == key and str(e.value).startswith(key)

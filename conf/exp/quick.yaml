@@ -18,6 +18,8 @@ data:
 model:
   cascade:
     n_features: 300
+    # 8 trees of depth 5: out-of-bag means of ~3 trees are too noisy (10.3 vs 7.9 cm, seed 3)
+    state_update: in_sample
 
 trainer:
   callbacks:

@@ -28,6 +28,7 @@ model:
   cascade:
     n_features: 24
     init_points: 256
+    state_update: in_sample  # ridge regression has no out-of-bag predictions
   eval_batch_size: 64
 
 n_log_images: 2

@@ -26,9 +26,11 @@ cascade:
   # joints before fitting (measured: 12.3 -> 10.9 cm pose_gradient, 8.0 cm euler on the
   # shared mocap at 2/3/2 stages); "none": raw units, the paper verbatim.
   target_weight: joint_metric
-  # "in_sample" (Algorithm 1) or "oob": move the training poses with out-of-bag
-  # predictions (what the forest does on unseen frames).
-  state_update: in_sample
+  # "oob": move the training poses with out-of-bag predictions (what the forest does on
+  # unseen frames), or "in_sample" (Algorithm 1 verbatim). Measured on the shared mocap
+  # (16 trees of depth 12): 8.7 -> 5.7 cm validation error (euler). Small forests of
+  # few trees (exp/quick) do better in_sample: their out-of-bag means are too noisy.
+  state_update: oob
   # Frames the learner is fitted on per stage (seeded subset; line search uses all); null = all.
   max_train_samples: null
   line_search_beta0: 1.0
