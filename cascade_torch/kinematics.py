@@ -272,6 +272,7 @@ def joints_and_jacobian(
             joint and rotational-DOF index (0-based among the D) of each non-zero pair,
             the (3 P,) flat output columns `(3 j + c) * n_dof + k` they fill,
             coordinate-major, and the (3 J,) columns of the root translation's ones.
+
     Returns:
         p: (B, J, 3) positions in level order. jac: (B, 3 J, n_dof) with rows in the
         joint order that `cols` encodes.
