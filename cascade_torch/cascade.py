@@ -734,8 +734,8 @@ class CascadeFitter:
             return None
         N = tr.state.shape[0]
         rows = torch.unique(torch.linspace(0, N - 1, min(N, n)).round().long())
-        jac = self.skeleton.jacobian(tr.state[rows], tr.frames.bones[rows])[:, :, dims]
-        return (jac.double() ** 2).sum(1).mean(0).sqrt().clamp_min(1e-6).float()
+        scale = self.objective.jacobi_scale(tr.state[rows], tr.frames.bones[rows], dims)
+        return scale.sqrt().clamp_min(1e-6).float()
 
     # -------------------------------------------------------------------- fit
     def fit_stage(self) -> Dict[str, Any]:

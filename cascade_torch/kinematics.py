@@ -194,15 +194,23 @@ def forward_kinematics(
     return R_out, p_out, a_out
 
 
-def jacobian_sources(J: int, n: int, pair_tables: List[Tensor]) -> Tensor:
-    """(3 J n,) long: for every flat output column of the Jacobian, its row in the
-    per-chunk source `[pair values (3 P); a row of 0; a row of 1]`."""
-    pair_joint, pair_dof, cols, trans_cols = pair_tables
+def jacobian_outputs(q: Tensor, J: int, pair_tables: List[Tensor]) -> Tuple[Tensor, Tensor, Tensor]:
+    """What `jacobian_chunks` fills and reads, for a batch q (B, n).
+
+    Returns:
+        source: (3 J n,) long, for every flat output column of the Jacobian its row in
+            the per-chunk source `[pair values (3 P); a row of 0; a row of 1]`.
+        p_out: (B, J, 3) and jac: (B, 3 J n), uninitialised.
+    """
+    B, n = q.shape[0], q.shape[1]
+    pair_joint, cols, trans_cols = pair_tables[0], pair_tables[2], pair_tables[3]
     P = pair_joint.shape[0]
     source = torch.full((3 * J * n,), 3 * P, dtype=torch.long, device=cols.device)
     source[cols] = torch.arange(3 * P, device=cols.device)
     source[trans_cols] = 3 * P + 1
-    return source
+    p_out = torch.empty(B, J, 3, dtype=q.dtype, device=q.device)
+    jac = torch.empty(B, 3 * J * n, dtype=q.dtype, device=q.device)
+    return source, p_out, jac
 
 
 def jacobian_chunks(
@@ -278,9 +286,7 @@ def joints_and_jacobian(
         joint order that `cols` encodes.
     """
     B, n, J = q.shape[0], q.shape[1], rot_dof.shape[0]
-    source = jacobian_sources(J, n, pair_tables)
-    p_out = torch.empty(B, J, 3, dtype=q.dtype, device=q.device)
-    jac = torch.empty(B, 3 * J * n, dtype=q.dtype, device=q.device)
+    source, p_out, jac = jacobian_outputs(q, J, pair_tables)
     jacobian_chunks(q, offsets, rot_dof, rot_axis, level_parents, level_sizes, axis_tables, pair_tables, source,
                     p_out, jac, 0, B)
     return p_out, jac.view(B, 3 * J, n)

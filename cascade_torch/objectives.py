@@ -266,6 +266,16 @@ class Objective:
     def __init__(self, skeleton: Skeleton) -> None:
         self.skeleton = skeleton
 
+    def jacobi_scale(self, state: Tensor, bones: Tensor, dims: Tensor, chunk: int = 4096) -> Tensor:
+        """Mean over the batch of diag(J^T J) on `dims`, for q states: (D,) float64."""
+        acc = torch.zeros(dims.numel(), dtype=torch.float64)
+        B = state.shape[0]
+        for s in range(0, B, chunk):
+            b = bones if bones.dim() == 1 else bones[s: s + chunk]
+            jac = self.skeleton.jacobian(state[s: s + chunk], b)[:, :, dims]  # (b, 3J, D)
+            acc += (jac.double() ** 2).sum((0, 1))
+        return acc / max(B, 1)
+
     # state construction
     def init_state(self, q0: Tensor, bones: Tensor) -> Tensor:
         """State from an initial pose q0 (B, 38)."""
@@ -350,16 +360,6 @@ class PoseGradient(Objective):
         """Full negative gradient -(dJ/dq)^T (J(q) - J*): (B, 38), via `jacobian_t`."""
         res = self.skeleton.joints(state, bones) - gt_joints
         return -self.skeleton.jacobian_t(state, bones, res)
-
-    def jacobi_scale(self, state: Tensor, bones: Tensor, dims: Tensor, chunk: int = 4096) -> Tensor:
-        """Mean over the batch of diag(J^T J) on `dims`: (D,) float64."""
-        acc = torch.zeros(dims.numel(), dtype=torch.float64)
-        B = state.shape[0]
-        for s in range(0, B, chunk):
-            b = bones if bones.dim() == 1 else bones[s: s + chunk]
-            jac = self.skeleton.jacobian(state[s: s + chunk], b)[:, :, dims]  # (b, 3J, D)
-            acc += (jac.double() ** 2).sum((0, 1))
-        return acc / max(B, 1)
 
     def gauss_newton(self, state: Tensor, bones: Tensor, gt_joints: Tensor, dims: Tensor,
                      chunk: int = 4096) -> Tensor:

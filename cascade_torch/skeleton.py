@@ -409,9 +409,7 @@ class Skeleton(nn.Module):
             return K.joints_and_jacobian(q, off, self.rot_dof, self.rot_axis, self.level_parents,
                                          self.level_sizes, tables, pairs)
         B, n, J = q.shape[0], q.shape[1], len(self.joint_names)
-        source = K.jacobian_sources(J, n, pairs)
-        p = torch.empty(B, J, 3, dtype=q.dtype, device=q.device)
-        jac = torch.empty(B, 3 * J * n, dtype=q.dtype, device=q.device)
+        source, p, jac = K.jacobian_outputs(q, J, pairs)
         bounds = [B * t // n_tasks for t in range(n_tasks + 1)]
         threads = torch.get_num_threads()
         torch.set_num_threads(1)  # no nested OpenMP teams inside the parts
