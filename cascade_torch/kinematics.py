@@ -76,6 +76,8 @@ def forward_kinematics_cm(
     rot_axis: Tensor,
     level_parents: List[Tensor],
     level_sizes: List[int],
+    R_buf: Optional[Tensor] = None,
+    p_buf: Optional[Tensor] = None,
 ) -> Tuple[Tensor, Tensor]:
     """World rotations and positions of every joint, component-major, in level order.
 
@@ -93,6 +95,8 @@ def forward_kinematics_cm(
         level_parents: per level after the root, (n_l,) long index of each joint's
             parent within the previous level.
         level_sizes: number of joints per level, root level (size 1) first.
+        R_buf, p_buf: optional (3, 3, J, B) and (3, J, B) tensors (views allowed) to
+            write R and p into, so a chunked caller reuses cache-resident memory.
 
     Returns:
         R: (3, 3, J, B) world rotations. p: (3, J, B) world positions.
@@ -114,10 +118,32 @@ def forward_kinematics_cm(
         Rs.append(R)
         ps.append(p)
         start = end
-    return torch.cat(Rs, 2), torch.cat(ps, 1)
+    if R_buf is None or p_buf is None:
+        return torch.cat(Rs, 2), torch.cat(ps, 1)
+    # the same copy as cat, into the caller's cache-resident buffers
+    torch.cat(Rs, 2, out=R_buf)
+    torch.cat(ps, 1, out=p_buf)
+    return R_buf, p_buf
 
 
-def dof_axes_cm(R: Tensor, qz: Tensor, col_a: Tensor, col_b: Tensor, twist_dof: Tensor, twist_sign: Tensor
+def axis_columns(R: Tensor) -> Tensor:
+    """(3, 3, J, B) world rotations -> (3, 3 J + 3, B): column c of joint j at `c * J + j`,
+    then the world axes x, y, z (the root's parent), as `dof_axes_cm` reads them."""
+    J, B = R.shape[2], R.shape[3]
+    eye = torch.eye(3, dtype=R.dtype, device=R.device)[:, :, None].expand(3, 3, B)
+    return torch.cat([R.reshape(3, 3 * J, B), eye], 1)
+
+
+def axis_workspace(J: int, B: int, dtype: torch.dtype, device: torch.device) -> Tuple[Tensor, Tensor]:
+    """A (3, 3 J + 3, B) `axis_columns` buffer with the world axes filled in, and the
+    (3, 3, J, B) view of it that `forward_kinematics_cm(R_buf=...)` writes R into, so
+    the axes need no copy of R."""
+    cols = torch.empty(3, 3 * J + 3, B, dtype=dtype, device=device)
+    cols[:, 3 * J:] = torch.eye(3, dtype=dtype, device=device)[:, :, None]
+    return cols, cols[:, : 3 * J].view(3, 3, J, B)
+
+
+def dof_axes_cm(cols: Tensor, qz: Tensor, col_a: Tensor, col_b: Tensor, twist_dof: Tensor, twist_sign: Tensor
                 ) -> Tensor:
     """World axis of every rotational DOF, read off the world rotations.
 
@@ -128,7 +154,7 @@ def dof_axes_cm(R: Tensor, qz: Tensor, col_a: Tensor, col_b: Tensor, twist_dof: 
     outside slot 1: two row gathers and a few multiply-adds, no matrix products.
 
     Args:
-        R: (3, 3, J, B) world rotations (component-major).
+        cols: (3, 3 J + 3, B) world rotation columns, see `axis_columns`.
         qz: (n_dof + 1, B) joint coordinates with a zero last row.
         col_a, col_b: (D,) long column index into the (3 J + 3) columns "column c of
             joint j" = `c * J + j`, then the world axes x, y, z (the root's parent).
@@ -138,12 +164,10 @@ def dof_axes_cm(R: Tensor, qz: Tensor, col_a: Tensor, col_b: Tensor, twist_dof: 
     Returns:
         (3, D, B) unit axes.
     """
-    J, B = R.shape[2], R.shape[3]
-    eye = torch.eye(3, dtype=R.dtype, device=R.device)[:, :, None].expand(3, 3, B)
-    cols = torch.cat([R.reshape(3, 3 * J, B), eye], 1)  # (3 rows, 3J + 3 columns, B)
     t = qz.index_select(0, twist_dof)
     return (cols.index_select(1, col_a) * torch.cos(t)
             + cols.index_select(1, col_b) * (torch.sin(t) * twist_sign[:, None]))
+
 
 
 def forward_kinematics(
@@ -189,18 +213,25 @@ def forward_kinematics(
         if need_rotations:
             R_out[s:e] = R.permute(3, 2, 0, 1)
         if D > 0:
-            a = dof_axes_cm(R, qz, tables[0], tables[1], tables[2], tables[3])
+            a = dof_axes_cm(axis_columns(R), qz, tables[0], tables[1], tables[2], tables[3])
             a_out[s:e] = a.permute(2, 1, 0)
     return R_out, p_out, a_out
 
 
-def jacobian_outputs(q: Tensor, J: int, pair_tables: List[Tensor]) -> Tuple[Tensor, Tensor, Tensor]:
+def jacobian_outputs(q: Tensor, J: int, pair_tables: List[Tensor], out: Optional[Tensor] = None
+                     ) -> Tuple[Tensor, Tensor, Tensor]:
     """What `jacobian_chunks` fills and reads, for a batch q (B, n).
+
+    Args:
+        out: optional (B, 3 J, n) contiguous tensor of q's dtype to write the Jacobian
+            into; every entry is overwritten. Reusing one across calls saves faulting in
+            fresh pages, which costs as much as filling them.
 
     Returns:
         source: (3 J n,) long, for every flat output column of the Jacobian its row in
             the per-chunk source `[pair values (3 P); a row of 0; a row of 1]`.
-        p_out: (B, J, 3) and jac: (B, 3 J n), uninitialised.
+        p_out: (B, J, 3), uninitialised, and jac: (B, 3 J n), `out` viewed flat or
+            uninitialised.
     """
     B, n = q.shape[0], q.shape[1]
     pair_joint, cols, trans_cols = pair_tables[0], pair_tables[2], pair_tables[3]
@@ -209,7 +240,13 @@ def jacobian_outputs(q: Tensor, J: int, pair_tables: List[Tensor]) -> Tuple[Tens
     source[cols] = torch.arange(3 * P, device=cols.device)
     source[trans_cols] = 3 * P + 1
     p_out = torch.empty(B, J, 3, dtype=q.dtype, device=q.device)
-    jac = torch.empty(B, 3 * J * n, dtype=q.dtype, device=q.device)
+    if out is None:
+        jac = torch.empty(B, 3 * J * n, dtype=q.dtype, device=q.device)
+    else:
+        if list(out.shape) != [B, 3 * J, n] or out.dtype != q.dtype or not out.is_contiguous():
+            raise ValueError("out must be a contiguous (B, 3J, n_dof) = " + str([B, 3 * J, n]) + " tensor of "
+                             + str(q.dtype) + ", got " + str(list(out.shape)) + " " + str(out.dtype))
+        jac = out.view(B, 3 * J * n)
     return source, p_out, jac
 
 
@@ -236,19 +273,28 @@ def jacobian_chunks(
     origin = dof_joint.index_select(0, pair_dof)
     per_pose = offsets.shape[0] != 1
     off_all = offsets.permute(2, 1, 0)
-    consts = torch.zeros(2, min(stop - start, chunk), dtype=q.dtype, device=q.device)
-    consts[1] = 1.0
+    J, P, C = rot_dof.shape[0], pair_joint.shape[0], min(stop - start, chunk)
+    # cache-sized workspaces, reused by every chunk
+    cols_buf, R_buf = axis_workspace(J, C, q.dtype, q.device)
+    p_buf = torch.empty(3, J, C, dtype=q.dtype, device=q.device)
+    vals = torch.empty(C, 3 * P + 2, dtype=q.dtype, device=q.device)  # pair values, then a 0 and a 1
+    vals[:, 3 * P] = 0.0
+    vals[:, 3 * P + 1] = 1.0
     for s in range(start, stop, chunk):
         e = min(stop, s + chunk)
+        b = e - s
         qz = _with_zero_row(q[s:e])
         off = off_all[:, :, s:e] if per_pose else off_all
-        R, p = forward_kinematics_cm(qz, off, rot_dof, rot_axis, level_parents, level_sizes)
-        a = dof_axes_cm(R, qz, col_a, col_b, twist_dof, twist_sign).index_select(1, pair_dof)  # (3, P, b)
-        d = p.index_select(1, pair_joint) - p.index_select(1, origin)
-        cr = torch.cat([a[1] * d[2] - a[2] * d[1], a[2] * d[0] - a[0] * d[2], a[0] * d[1] - a[1] * d[0],
-                        consts[:, : e - s]])  # (3P + 2, b): the pair values, then a row of 0, a row of 1
+        R, p = forward_kinematics_cm(qz, off, rot_dof, rot_axis, level_parents, level_sizes,
+                                     R_buf[..., :b], p_buf[..., :b])
+        a = dof_axes_cm(cols_buf[..., :b], qz, col_a, col_b, twist_dof, twist_sign).index_select(1, pair_dof)
+        d = p.index_select(1, pair_joint) - p.index_select(1, origin)  # (3, P, b)
+        for c in range(3):  # (a x d)_c, written batch-major
+            i, k = (c + 1) % 3, (c + 2) % 3
+            x = a[i] * d[k]
+            vals[:b, c * P:(c + 1) * P] = x.sub_(a[k] * d[i]).t()
         # one gather per output row writes every entry once, in order
-        torch.index_select(cr.t().contiguous(), 1, source, out=jac[s:e])
+        torch.index_select(vals[:b], 1, source, out=jac[s:e])
         p_out[s:e] = p.permute(2, 1, 0)
     return stop - start
 
@@ -262,6 +308,7 @@ def joints_and_jacobian(
     level_sizes: List[int],
     axis_tables: List[Tensor],
     pair_tables: List[Tensor],
+    out: Optional[Tensor] = None,
 ) -> Tuple[Tensor, Tensor]:
     """Joint positions and the analytic geometric Jacobian in one pass.
 
@@ -280,13 +327,14 @@ def joints_and_jacobian(
             joint and rotational-DOF index (0-based among the D) of each non-zero pair,
             the (3 P,) flat output columns `(3 j + c) * n_dof + k` they fill,
             coordinate-major, and the (3 J,) columns of the root translation's ones.
+        out: optional (B, 3 J, n_dof) buffer for the Jacobian (see `jacobian_outputs`).
 
     Returns:
         p: (B, J, 3) positions in level order. jac: (B, 3 J, n_dof) with rows in the
         joint order that `cols` encodes.
     """
     B, n, J = q.shape[0], q.shape[1], rot_dof.shape[0]
-    source, p_out, jac = jacobian_outputs(q, J, pair_tables)
+    source, p_out, jac = jacobian_outputs(q, J, pair_tables, out)
     jacobian_chunks(q, offsets, rot_dof, rot_axis, level_parents, level_sizes, axis_tables, pair_tables, source,
                     p_out, jac, 0, B)
     return p_out, jac.view(B, 3 * J, n)

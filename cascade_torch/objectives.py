@@ -270,11 +270,19 @@ class Objective:
         """Mean over the batch of diag(J^T J) on `dims`, for q states: (D,) float64."""
         acc = torch.zeros(dims.numel(), dtype=torch.float64)
         B = state.shape[0]
+        buf = self._jacobian_buffer(state, chunk)
         for s in range(0, B, chunk):
             b = bones if bones.dim() == 1 else bones[s: s + chunk]
-            jac = self.skeleton.jacobian(state[s: s + chunk], b)[:, :, dims]  # (b, 3J, D)
+            q = state[s: s + chunk]
+            jac = self.skeleton.jacobian(q, b, buf[: q.shape[0]])[:, :, dims]  # (b, 3J, D)
             acc += (jac.double() ** 2).sum((0, 1))
         return acc / max(B, 1)
+
+    def _jacobian_buffer(self, state: Tensor, chunk: int) -> Tensor:
+        """One (chunk, 3J, 38) Jacobian buffer that a chunked loop reuses (fresh pages cost
+        as much as computing the entries)."""
+        J = len(self.skeleton.joint_names)
+        return torch.empty(min(chunk, state.shape[0]), 3 * J, state.shape[1], dtype=state.dtype)
 
     # state construction
     def init_state(self, q0: Tensor, bones: Tensor) -> Tensor:
@@ -366,9 +374,11 @@ class PoseGradient(Objective):
         """Damped Gauss-Newton step on `dims` per frame: (B, D), float64 solve."""
         B = state.shape[0]
         out = torch.empty(B, dims.numel(), dtype=state.dtype)
+        buf = self._jacobian_buffer(state, chunk)
         for s in range(0, B, chunk):
             b = bones if bones.dim() == 1 else bones[s: s + chunk]
-            J, jac = self.skeleton.joints_and_jacobian(state[s: s + chunk], b)
+            q = state[s: s + chunk]
+            J, jac = self.skeleton.joints_and_jacobian(q, b, buf[: q.shape[0]])
             r = (J - gt_joints[s: s + chunk]).reshape(J.shape[0], -1, 1).double()
             Js = jac[:, :, dims].double()  # (b, 3J, D)
             H = Js.transpose(1, 2) @ Js

@@ -16,9 +16,10 @@ human joint limits. The root uses yaw (y) outermost, so its singularity is at
 """
 
 
+import functools
 import math
 from concurrent.futures import ThreadPoolExecutor
-from typing import Dict, List, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import torch
 from torch import Tensor, nn
@@ -141,6 +142,15 @@ GROUP_JOINTS: Dict[str, List[str]] = {
 
 # Poses per parallel part of a Jacobian batch (smaller batches run on one thread).
 PARALLEL_MIN_POSES = 16384
+
+
+@functools.lru_cache(maxsize=None)
+def _scripted_jacobian_chunks():
+    """`kinematics.jacobian_chunks` compiled by TorchScript, once per process. Its
+    interpreter runs the ~150 small ops of a chunk with less overhead than Python and
+    without holding the GIL, so parallel parts really overlap (measured 1.23 -> 0.94 s
+    for 200 K poses on 2 threads)."""
+    return torch.jit.script(K.jacobian_chunks)
 
 
 class Skeleton(nn.Module):
@@ -379,11 +389,15 @@ class Skeleton(nn.Module):
                 torch.cat([eye, a], 1), p_lv[:, self.dof_joint_lv])
 
     @torch.jit.export
-    def joints_and_jacobian(self, q: Tensor, bones: Tensor) -> Tuple[Tensor, Tensor]:
+    def joints_and_jacobian(self, q: Tensor, bones: Tensor, out: Optional[Tensor] = None
+                            ) -> Tuple[Tensor, Tensor]:
         """`joints` and the analytic geometric Jacobian `dJ/dq` from one FK pass.
 
         Args:
             q: (B, 38). bones: (n_bones,) or (B, n_bones).
+            out: optional contiguous (B, 3J, 38) tensor of q's dtype that receives the
+                Jacobian (every entry overwritten). Reuse one across calls of the same
+                batch size: a fresh 200 K-pose Jacobian is 2.2 GB of new pages.
 
         Returns:
             joints: (B, J, 3). jacobian: (B, 3J, 38); row `3j + c` is coordinate c of joint j.
@@ -393,31 +407,33 @@ class Skeleton(nn.Module):
         off = self._offsets_lv(q, bones)
         if torch.jit.is_scripting():
             p, jac = K.joints_and_jacobian(q, off, self.rot_dof, self.rot_axis, self.level_parents,
-                                           self.level_sizes, tables, pairs)
+                                           self.level_sizes, tables, pairs, out)
         else:
-            p, jac = self._joints_and_jacobian_threads(q, off, tables, pairs)
+            p, jac = self._joints_and_jacobian_threads(q, off, tables, pairs, out)
         return p.index_select(1, self.to_public), jac
 
     @torch.jit.unused
-    def _joints_and_jacobian_threads(self, q: Tensor, off: Tensor, tables: List[Tensor], pairs: List[Tensor]
-                                     ) -> Tuple[Tensor, Tensor]:
-        """Eager `kinematics.joints_and_jacobian` with a big batch split over the intra-op
-        threads: each part runs on a Python thread with single-threaded ops (torch releases
-        the GIL inside every op), which beats OpenMP on ops of a few thousand elements."""
-        n_tasks = max(1, min(torch.get_num_threads(), q.shape[0] // PARALLEL_MIN_POSES))
-        if n_tasks == 1:
-            return K.joints_and_jacobian(q, off, self.rot_dof, self.rot_axis, self.level_parents,
-                                         self.level_sizes, tables, pairs)
+    def _joints_and_jacobian_threads(self, q: Tensor, off: Tensor, tables: List[Tensor], pairs: List[Tensor],
+                                     out: Optional[Tensor]) -> Tuple[Tensor, Tensor]:
+        """Eager `kinematics.joints_and_jacobian` through its TorchScript-compiled chunk
+        loop, a big batch split over the intra-op threads: each part runs on a Python
+        thread with single-threaded ops, which beats OpenMP on ops of a few thousand
+        elements."""
         B, n, J = q.shape[0], q.shape[1], len(self.joint_names)
-        source, p, jac = K.jacobian_outputs(q, J, pairs)
+        source, p, jac = K.jacobian_outputs(q, J, pairs, out)
+        chunks = _scripted_jacobian_chunks()
+        args = (q, off, self.rot_dof, self.rot_axis, self.level_parents, self.level_sizes, tables, pairs, source,
+                p, jac)
+        n_tasks = max(1, min(torch.get_num_threads(), B // PARALLEL_MIN_POSES))
+        if n_tasks == 1:
+            chunks(*args, 0, B)
+            return p, jac.view(B, 3 * J, n)
         bounds = [B * t // n_tasks for t in range(n_tasks + 1)]
         threads = torch.get_num_threads()
         torch.set_num_threads(1)  # no nested OpenMP teams inside the parts
         try:
             with ThreadPoolExecutor(n_tasks) as pool:
-                done = [pool.submit(K.jacobian_chunks, q, off, self.rot_dof, self.rot_axis, self.level_parents,
-                                    self.level_sizes, tables, pairs, source, p, jac, bounds[t], bounds[t + 1])
-                        for t in range(n_tasks)]
+                done = [pool.submit(chunks, *args, bounds[t], bounds[t + 1]) for t in range(n_tasks)]
                 for f in done:
                     f.result()
         finally:
@@ -425,9 +441,10 @@ class Skeleton(nn.Module):
         return p, jac.view(B, 3 * J, n)
 
     @torch.jit.export
-    def jacobian(self, q: Tensor, bones: Tensor) -> Tensor:
-        """Analytic geometric Jacobian `dJ/dq`: (B, 3J, 38) for q (B, 38)."""
-        return self.joints_and_jacobian(q, bones)[1]
+    def jacobian(self, q: Tensor, bones: Tensor, out: Optional[Tensor] = None) -> Tensor:
+        """Analytic geometric Jacobian `dJ/dq`: (B, 3J, 38) for q (B, 38); `out` as in
+        `joints_and_jacobian`."""
+        return self.joints_and_jacobian(q, bones, out)[1]
 
     @torch.jit.export
     def jacobian_t(self, q: Tensor, bones: Tensor, residual: Tensor) -> Tensor:

@@ -1,8 +1,9 @@
 """Time batched forward kinematics + analytic Jacobian on many random poses.
 
 Usage: python tools/bench_skeleton.py [--n 200000] [--repeats 5] [--threads 2]
-Prints one JSON line: medians in seconds for FK, FK+Jacobian and FK+J^T r, and
-pytorch-kinematics' own FK on a subset (scaled to n) for comparison.
+Prints one JSON line: medians in seconds for FK, FK+Jacobian (into a fresh tensor
+and into a reused `out=` buffer, as a chunked training loop calls it), FK+J^T r,
+and pytorch-kinematics' own FK on a subset (scaled to n) for comparison.
 
 The Jacobian of 200 K poses is 2.2 GB of fresh memory per call, and faulting in
 its 4 KB pages costs as much as computing it. PyTorch's allocator backs large
@@ -52,6 +53,9 @@ def main() -> None:
     with torch.no_grad():
         t_fk = _median_time(lambda: sk.joints(q, bones), args.repeats)
         t_jac = _median_time(lambda: sk.joints_and_jacobian(q, bones), args.repeats)
+        buf = torch.empty(args.n, 3 * len(sk.joint_names), 38)
+        t_jac_out = _median_time(lambda: sk.joints_and_jacobian(q, bones, buf), args.repeats)
+        del buf
         t_jt = _median_time(lambda: sk.jacobian_t(q, bones, r), args.repeats)
         chain = sk.chain(bones)
         names = chain.get_joint_parameter_names()
@@ -60,6 +64,7 @@ def main() -> None:
     print(json.dumps({
         "n_poses": args.n, "threads": args.threads, "thp_mem_alloc": os.environ["THP_MEM_ALLOC_ENABLE"],
         "fk_s": round(t_fk, 4), "fk_plus_jacobian_s": round(t_jac, 4),
+        "fk_plus_jacobian_out_s": round(t_jac_out, 4),
         "fk_plus_jacobian_transpose_s": round(t_jt, 4),
         "pytorch_kinematics_fk_s_scaled": round(t_pk * args.n / args.pk_subset, 3),
     }))
