@@ -144,15 +144,21 @@ def mean_shift(points: Tensor, bandwidth: float = 0.15, iters: int = 10) -> Tens
     Returns:
         (B, 3) modes.
     """
-    m = torch.median(points, dim=1).values
+    m0 = torch.median(points, dim=1).values  # (B, 3)
+    pc = points - m0.unsqueeze(1)  # centred, so the expanded distance below loses few digits
+    pt = pc.transpose(1, 2)  # (B, 3, M)
     inv = -0.5 / (bandwidth * bandwidth)
+    pp = (pc * pc).sum(-1).unsqueeze(1) * inv  # (B, 1, M)
+    # [p, 1]: the kernel-weighted sum of the points and the total weight from one bmm
+    pts1 = torch.cat([pc, torch.ones_like(pc[:, :, :1])], -1)  # (B, M, 4)
+    m = torch.zeros_like(m0).unsqueeze(1)  # (B, 1, 3), relative to m0
     for _ in range(iters):
-        d2 = (points - m.unsqueeze(1)).pow(2).sum(-1)  # (B, M)
-        k = torch.exp(d2 * inv)
-        s = k.sum(1, keepdim=True)
-        new = (k.unsqueeze(-1) * points).sum(1) / s.clamp_min(1e-30)
-        m = torch.where(s > 0, new, m)
-    return m
+        # inv |p - m|^2 = inv |p|^2 - 2 inv m.p + inv |m|^2: one batched matmul per step
+        k = torch.exp(torch.baddbmm(pp + inv * (m * m).sum(-1, keepdim=True), m, pt, alpha=-2.0 * inv))
+        s = torch.bmm(k, pts1)  # (B, 1, 4)
+        w = s[:, :, 3:]
+        m = torch.where(w > 0, s[:, :, :3] / w.clamp_min(1e-30), m)
+    return (m0.unsqueeze(1) + m).squeeze(1)
 
 
 def pose_from_mode(mode: Tensor, count: Tensor, a_pose: Tensor, root_offset: Tensor,

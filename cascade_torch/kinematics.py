@@ -169,7 +169,6 @@ def dof_axes_cm(cols: Tensor, qz: Tensor, col_a: Tensor, col_b: Tensor, twist_do
             + cols.index_select(1, col_b) * (torch.sin(t) * twist_sign[:, None]))
 
 
-
 def forward_kinematics(
     q: Tensor,
     offsets: Tensor,
@@ -196,26 +195,55 @@ def forward_kinematics(
         R: (B, J, 3, 3) world rotations (or empty). p: (B, J, 3) world positions.
         a: (B, D, 3) DOF axes (or empty).
     """
-    B, J = q.shape[0], rot_dof.shape[0]
+    R_out, p_out, a_out = fk_outputs(q, rot_dof.shape[0], need_rotations, axis_tables)
+    forward_kinematics_chunks(q, offsets, rot_dof, rot_axis, level_parents, level_sizes, R_out, p_out, a_out,
+                              [] if axis_tables is None else axis_tables, 0, q.shape[0], chunk)
+    return R_out, p_out, a_out
+
+
+def fk_outputs(q: Tensor, J: int, need_rotations: bool, axis_tables: Optional[List[Tensor]]
+               ) -> Tuple[Tensor, Tensor, Tensor]:
+    """Uninitialised R (B or 0, J, 3, 3), p (B, J, 3) and a (B or 0, D, 3) that
+    `forward_kinematics_chunks` fills."""
+    B = q.shape[0]
+    D = 0 if axis_tables is None else axis_tables[0].shape[0]
     R_out = torch.empty(B if need_rotations else 0, J, 3, 3, dtype=q.dtype, device=q.device)
     p_out = torch.empty(B, J, 3, dtype=q.dtype, device=q.device)
-    tables: List[Tensor] = [] if axis_tables is None else axis_tables
-    D = tables[0].shape[0] if len(tables) > 0 else 0
     a_out = torch.empty(B if D > 0 else 0, D, 3, dtype=q.dtype, device=q.device)
+    return R_out, p_out, a_out
+
+
+def forward_kinematics_chunks(
+    q: Tensor,
+    offsets: Tensor,
+    rot_dof: Tensor,
+    rot_axis: Tensor,
+    level_parents: List[Tensor],
+    level_sizes: List[int],
+    R_out: Tensor,
+    p_out: Tensor,
+    a_out: Tensor,
+    axis_tables: List[Tensor],
+    start: int,
+    stop: int,
+    chunk: int = CHUNK,
+) -> int:
+    """Fill rows `start:stop` of the `fk_outputs` (an empty R or a skips it), chunk by
+    chunk; returns the number of poses done."""
     per_pose = offsets.shape[0] != 1
     off_all = offsets.permute(2, 1, 0)  # (3, J, B or 1)
-    for s in range(0, B, chunk):
-        e = min(B, s + chunk)
+    for s in range(start, stop, chunk):
+        e = min(stop, s + chunk)
         qz = _with_zero_row(q[s:e])
         off = off_all[:, :, s:e] if per_pose else off_all
         R, p = forward_kinematics_cm(qz, off, rot_dof, rot_axis, level_parents, level_sizes)
         p_out[s:e] = p.permute(2, 1, 0)
-        if need_rotations:
+        if R_out.shape[0] > 0:
             R_out[s:e] = R.permute(3, 2, 0, 1)
-        if D > 0:
-            a = dof_axes_cm(axis_columns(R), qz, tables[0], tables[1], tables[2], tables[3])
+        if a_out.shape[0] > 0:
+            a = dof_axes_cm(axis_columns(R), qz, axis_tables[0], axis_tables[1], axis_tables[2], axis_tables[3])
             a_out[s:e] = a.permute(2, 1, 0)
-    return R_out, p_out, a_out
+    return stop - start
 
 
 def jacobian_outputs(q: Tensor, J: int, pair_tables: List[Tensor], out: Optional[Tensor] = None

@@ -145,12 +145,31 @@ PARALLEL_MIN_POSES = 16384
 
 
 @functools.lru_cache(maxsize=None)
-def _scripted_jacobian_chunks():
-    """`kinematics.jacobian_chunks` compiled by TorchScript, once per process. Its
+def _scripted(name: str):
+    """`kinematics.<name>` (a chunk loop) compiled by TorchScript, once per process. Its
     interpreter runs the ~150 small ops of a chunk with less overhead than Python and
-    without holding the GIL, so parallel parts really overlap (measured 1.23 -> 0.94 s
-    for 200 K poses on 2 threads)."""
-    return torch.jit.script(K.jacobian_chunks)
+    without holding the GIL, so parallel parts really overlap (FK + Jacobian of 200 K
+    poses on 2 threads: 1.23 -> 0.94 s)."""
+    return torch.jit.script(getattr(K, name))
+
+
+def _run_split(fn, B: int, args: tuple) -> None:
+    """`fn(*args, start, stop)` over [0, B): a big batch split over the intra-op threads,
+    each part on a Python thread with single-threaded ops, which beats OpenMP on ops of
+    a few thousand elements; small batches in one call."""
+    n_tasks = max(1, min(torch.get_num_threads(), B // PARALLEL_MIN_POSES))
+    if n_tasks == 1:
+        fn(*args, 0, B)
+        return
+    bounds = [B * t // n_tasks for t in range(n_tasks + 1)]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # no nested OpenMP teams inside the parts
+    try:
+        with ThreadPoolExecutor(n_tasks) as pool:
+            for f in [pool.submit(fn, *args, bounds[t], bounds[t + 1]) for t in range(n_tasks)]:
+                f.result()
+    finally:
+        torch.set_num_threads(threads)
 
 
 class Skeleton(nn.Module):
@@ -347,6 +366,25 @@ class Skeleton(nn.Module):
     def _axis_tables(self, dtype: torch.dtype) -> List[Tensor]:
         return [self.axis_col_a, self.axis_col_b, self.axis_twist_dof, self.axis_twist_sign.to(dtype)]
 
+    def _fk(self, q: Tensor, bones: Tensor, need_rotations: bool, axis_tables: Optional[List[Tensor]]
+            ) -> Tuple[Tensor, Tensor, Tensor]:
+        """`kinematics.forward_kinematics` in level order; in eager mode without autograd
+        through the compiled chunk loop split over the threads."""
+        off = self._offsets_lv(q, bones)
+        if torch.jit.is_scripting() or (torch.is_grad_enabled() and (q.requires_grad or off.requires_grad)):
+            return K.forward_kinematics(q, off, self.rot_dof, self.rot_axis, self.level_parents, self.level_sizes,
+                                        need_rotations, axis_tables)
+        return self._fk_threads(q, off, need_rotations, axis_tables)
+
+    @torch.jit.unused
+    def _fk_threads(self, q: Tensor, off: Tensor, need_rotations: bool, axis_tables: Optional[List[Tensor]]
+                    ) -> Tuple[Tensor, Tensor, Tensor]:
+        R, p, a = K.fk_outputs(q, len(self.joint_names), need_rotations, axis_tables)
+        _run_split(_scripted("forward_kinematics_chunks"), q.shape[0],
+                   (q, off, self.rot_dof, self.rot_axis, self.level_parents, self.level_sizes, R, p, a,
+                    [] if axis_tables is None else axis_tables))
+        return R, p, a
+
     @torch.jit.export
     def frames(self, q: Tensor, bones: Tensor) -> Tuple[Tensor, Tensor]:
         """World rotations and positions of all joints.
@@ -358,15 +396,13 @@ class Skeleton(nn.Module):
         Returns:
             R: (B, J, 3, 3) world rotations. p: (B, J, 3) world positions, metres.
         """
-        R, p, _ = K.forward_kinematics(q, self._offsets_lv(q, bones), self.rot_dof, self.rot_axis,
-                                       self.level_parents, self.level_sizes, True)
+        R, p, _ = self._fk(q, bones, True, None)
         return R.index_select(1, self.to_public), p.index_select(1, self.to_public)
 
     @torch.jit.export
     def joints(self, q: Tensor, bones: Tensor) -> Tensor:
         """Joint positions `J(q)`: (B, J, 3) metres, for q (B, 38)."""
-        _, p, _ = K.forward_kinematics(q, self._offsets_lv(q, bones), self.rot_dof, self.rot_axis,
-                                       self.level_parents, self.level_sizes, False)
+        _, p, _ = self._fk(q, bones, False, None)
         return p.index_select(1, self.to_public)
 
     @torch.jit.export
@@ -381,9 +417,7 @@ class Skeleton(nn.Module):
             a: (B, 38, 3) world axis of each DOF (world x, y, z for the root
             translation). o: (B, 38, 3) world origin of each DOF.
         """
-        R_lv, p_lv, a = K.forward_kinematics(q, self._offsets_lv(q, bones), self.rot_dof, self.rot_axis,
-                                             self.level_parents, self.level_sizes, True,
-                                             self._axis_tables(q.dtype))
+        R_lv, p_lv, a = self._fk(q, bones, True, self._axis_tables(q.dtype))
         eye = torch.eye(3, dtype=q.dtype, device=q.device).expand(q.shape[0], 3, 3)
         return (R_lv.index_select(1, self.to_public), p_lv.index_select(1, self.to_public),
                 torch.cat([eye, a], 1), p_lv[:, self.dof_joint_lv])
@@ -415,29 +449,12 @@ class Skeleton(nn.Module):
     @torch.jit.unused
     def _joints_and_jacobian_threads(self, q: Tensor, off: Tensor, tables: List[Tensor], pairs: List[Tensor],
                                      out: Optional[Tensor]) -> Tuple[Tensor, Tensor]:
-        """Eager `kinematics.joints_and_jacobian` through its TorchScript-compiled chunk
-        loop, a big batch split over the intra-op threads: each part runs on a Python
-        thread with single-threaded ops, which beats OpenMP on ops of a few thousand
-        elements."""
+        """Eager `kinematics.joints_and_jacobian` through its compiled chunk loop, split
+        over the threads (`_run_split`)."""
         B, n, J = q.shape[0], q.shape[1], len(self.joint_names)
         source, p, jac = K.jacobian_outputs(q, J, pairs, out)
-        chunks = _scripted_jacobian_chunks()
-        args = (q, off, self.rot_dof, self.rot_axis, self.level_parents, self.level_sizes, tables, pairs, source,
-                p, jac)
-        n_tasks = max(1, min(torch.get_num_threads(), B // PARALLEL_MIN_POSES))
-        if n_tasks == 1:
-            chunks(*args, 0, B)
-            return p, jac.view(B, 3 * J, n)
-        bounds = [B * t // n_tasks for t in range(n_tasks + 1)]
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)  # no nested OpenMP teams inside the parts
-        try:
-            with ThreadPoolExecutor(n_tasks) as pool:
-                done = [pool.submit(chunks, *args, bounds[t], bounds[t + 1]) for t in range(n_tasks)]
-                for f in done:
-                    f.result()
-        finally:
-            torch.set_num_threads(threads)
+        _run_split(_scripted("jacobian_chunks"), B, (q, off, self.rot_dof, self.rot_axis, self.level_parents,
+                                                     self.level_sizes, tables, pairs, source, p, jac))
         return p, jac.view(B, 3 * J, n)
 
     @torch.jit.export

@@ -157,3 +157,21 @@ def test_chunked_and_threaded_paths_agree(sk: Skeleton) -> None:
     p_ref, j_ref = sk.joints_and_jacobian(q[idx], bones[idx])
     assert torch.allclose(p1[idx], p_ref, atol=1e-6) and torch.allclose(j1[idx], j_ref, atol=1e-6)
     assert torch.allclose(p1, sk.joints(q, bones), atol=1e-6)
+
+
+def test_jacobian_into_a_reused_buffer(sk: Skeleton) -> None:
+    """`out=` receives every entry (stale values included), also when scripted; a buffer
+    of the wrong shape or dtype is refused with both shapes named."""
+    q = _random_poses(sk, 50, seed=9)
+    bones = sk.default_bones().double()
+    ref = sk.jacobian(q, bones)
+    buf = torch.full_like(ref, float("nan"))
+    got = sk.jacobian(q, bones, buf)
+    assert got.data_ptr() == buf.data_ptr() and torch.equal(got, ref)
+    scripted = torch.jit.script(sk)
+    buf.fill_(7.0)
+    assert torch.equal(scripted.jacobian(q, bones, buf), ref) and torch.equal(buf, ref)
+    with pytest.raises(ValueError, match=r"\[50, 72, 38\]"):
+        sk.jacobian(q, bones, torch.empty(50, 72, 37, dtype=torch.float64))
+    with pytest.raises(ValueError, match="float64"):
+        sk.jacobian(q, bones, torch.empty(50, 72, 38))
