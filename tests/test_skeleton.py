@@ -147,12 +147,15 @@ def test_chunked_and_threaded_paths_agree(sk: Skeleton) -> None:
     try:
         torch.set_num_threads(2)
         p2, j2 = sk.joints_and_jacobian(q, bones)
+        R2, f2 = sk.frames(q, bones)
         assert torch.get_num_threads() == 2  # restored after the threaded parts
         torch.set_num_threads(1)
         p1, j1 = sk.joints_and_jacobian(q, bones)
+        R1, f1 = sk.frames(q, bones)
     finally:
         torch.set_num_threads(threads)
     assert torch.equal(p1, p2) and torch.equal(j1, j2)
+    assert torch.equal(R1, R2) and torch.equal(f1, f2) and torch.equal(f1, p1)
     idx = torch.tensor([0, 1023, 1024, PARALLEL_MIN_POSES, n - 1])
     p_ref, j_ref = sk.joints_and_jacobian(q[idx], bones[idx])
     assert torch.allclose(p1[idx], p_ref, atol=1e-6) and torch.allclose(j1[idx], j_ref, atol=1e-6)
