@@ -30,6 +30,11 @@ from .skeleton import Skeleton
 DEFAULT_ROOT = (0.0, 0.0, 2.5)
 
 
+def is_foreground(depth: Tensor) -> Tensor:
+    """0 < depth < BACKGROUND / 2 (50 m) as bool; NaN is background."""
+    return (depth > 0) & (depth < 50.0)  # a literal: TorchScript cannot read module globals
+
+
 def _select(fg: Tensor, n_points: int) -> Tuple[Tensor, Tensor]:
     """Evenly spaced foreground entries of each row.
 
@@ -67,7 +72,7 @@ def foreground_points(depth: Tensor, intrinsics: Tensor, stride: int = 4,
     g = depth[:, ::stride, ::stride]
     B, Hg, Wg = g.shape[0], g.shape[1], g.shape[2]
     flat = g.reshape(B, Hg * Wg)
-    fg = (flat > 0) & (flat < 50.0)  # 50 = BACKGROUND / 2 (TorchScript cannot read module globals)
+    fg = is_foreground(flat)
     pos, count = _select(fg, n_points)
     z = torch.gather(flat, 1, pos)
     u = (pos % Wg).to(depth.dtype) * stride
@@ -114,7 +119,7 @@ def foreground_points_compact(src: CompactDepth, intrinsics: Tensor, stride: int
         v = (r0[frame] + torch.div(local, nc[frame], rounding_mode="floor")) * s
         idx = sub.offsets[sub.indices][frame] + (v - bb[frame, 1]) * bb[frame, 2] + (u - bb[frame, 0])
         d = sub.read_flat(idx)  # (T,) metres, BACKGROUND where no reading
-        fg = (d > 0) & (d < BACKGROUND * 0.5)
+        fg = is_foreground(d)
         cs = torch.cumsum(fg.to(torch.int64), 0)
         cs0 = torch.cat([torch.zeros(1, dtype=torch.int64), cs])
         base = cs0[start]
@@ -134,7 +139,11 @@ def foreground_points_compact(src: CompactDepth, intrinsics: Tensor, stride: int
 
 
 def mean_shift(points: Tensor, bandwidth: float = 0.15, iters: int = 10) -> Tensor:
-    """Mode of each point cloud by Gaussian-kernel mean shift, started at the median.
+    """Mode of each point cloud by Gaussian-kernel mean shift, started at a median.
+
+    The start is the per-axis median of at most 128 evenly spaced points (the
+    points come in raster order, so a strided subset spans the whole body); a median
+    of all M costs more than the ten iterations together.
 
     Args:
         points: (B, M, 3).
@@ -144,21 +153,39 @@ def mean_shift(points: Tensor, bandwidth: float = 0.15, iters: int = 10) -> Tens
     Returns:
         (B, 3) modes.
     """
-    m0 = torch.median(points, dim=1).values  # (B, 3)
-    pc = points - m0.unsqueeze(1)  # centred, so the expanded distance below loses few digits
-    pt = pc.transpose(1, 2)  # (B, 3, M)
+    pt = points.transpose(1, 2)
+    return mean_shift_cm(torch.cat([pt, torch.ones_like(pt[:, :1])], 1), bandwidth, iters)
+
+
+def mean_shift_cm(pt4: Tensor, bandwidth: float = 0.15, iters: int = 10) -> Tensor:
+    """`mean_shift` of coordinate-major homogeneous points pt4 (B, 4, M) (rows x, y, z, 1)."""
+    M = pt4.shape[2]
+    step = max(1, M // 128)
+    m0 = torch.median(pt4[:, :3, ::step], dim=2).values  # (B, 3)
+    # centred, so the expanded distance below loses few digits; the row of ones makes one
+    # matmul give the kernel-weighted sum and the total weight
+    pc = pt4[:, :3] - m0.unsqueeze(2)
+    pt4 = torch.cat([pc, pt4[:, 3:]], 1)
+    pc = pt4[:, :3]  # row-contiguous, as the products below want
     inv = -0.5 / (bandwidth * bandwidth)
-    pp = (pc * pc).sum(-1).unsqueeze(1) * inv  # (B, 1, M)
-    # [p, 1]: the kernel-weighted sum of the points and the total weight from one bmm
-    pts1 = torch.cat([pc, torch.ones_like(pc[:, :, :1])], -1)  # (B, M, 4)
-    m = torch.zeros_like(m0).unsqueeze(1)  # (B, 1, 3), relative to m0
+    pp = (pc * pc).sum(1) * inv  # (B, M)
+    m = torch.zeros_like(m0)  # (B, 3), relative to m0
+    few = pt4.shape[0] <= 8
     for _ in range(iters):
-        # inv |p - m|^2 = inv |p|^2 - 2 inv m.p + inv |m|^2: one batched matmul per step
-        k = torch.exp(torch.baddbmm(pp + inv * (m * m).sum(-1, keepdim=True), m, pt, alpha=-2.0 * inv))
-        s = torch.bmm(k, pts1)  # (B, 1, 4)
-        w = s[:, :, 3:]
-        m = torch.where(w > 0, s[:, :, :3] / w.clamp_min(1e-30), m)
-    return (m0.unsqueeze(1) + m).squeeze(1)
+        # inv |p - m|^2 = inv |p|^2 - 2 inv m.p + inv |m|^2 (<= 0, so exp cannot overflow)
+        ma = m * (-2.0 * inv)
+        mm = (m * m).sum(1, keepdim=True) * inv
+        if few:
+            # few frames: one small matmul is fewer operations than three broadcasts
+            logit = torch.baddbmm((pp + mm).unsqueeze(1), ma.unsqueeze(1), pc).squeeze(1)
+        else:
+            # many frames: a batched matmul of B (1 x 3) rows costs more than broadcasts
+            logit = torch.addcmul(pp, pc[:, 0], ma[:, 0:1])
+            logit = logit.addcmul_(pc[:, 1], ma[:, 1:2]).addcmul_(pc[:, 2], ma[:, 2:3]).add_(mm)
+        s = torch.matmul(pt4, torch.exp(logit).unsqueeze(2)).squeeze(2)  # (B, 4)
+        w = s[:, 3:]
+        m = torch.where(w > 0, s[:, :3] / w.clamp_min(1e-30), m)
+    return m0 + m
 
 
 def pose_from_mode(mode: Tensor, count: Tensor, a_pose: Tensor, root_offset: Tensor,

@@ -34,7 +34,7 @@ import torch
 from torch import Tensor, nn
 
 from . import BACKGROUND, __version__
-from .init import foreground_points, mean_shift, pose_from_mode
+from .init import foreground_points, mean_shift, mean_shift_cm, pose_from_mode
 
 __all__ = ["FastCascade", "FastStage", "RuntimeBuildError", "forest_arrays", "block_tables", "fk_plan",
            "stage_schedule"]
@@ -285,8 +285,9 @@ def fk_plan(skeleton: nn.Module, joints: Sequence[int], root_transform: Optional
 
     Returns:
         dict: `node_dof` (n,) long, `am` (16 n,), `bigm` (2 n + n_dof + n_bones, 16 n) float32
-        (`am_col`, `bigm_t`: the same as a column and transposed),
-        `anc` (n_steps, n) long, `joint_node` {joint: node of its world frame}, `n_nodes`.
+        (`am_col`: the same as a column; `am_col12` (12 n, 1), `bigm_t12` (12 n, rows of bigm):
+        the top three rows of every transform, transposed), `anc` (n_steps, n) long,
+        `joint_node` {joint: node of its world frame}, `n_nodes`.
     """
     parents = skeleton.parents.tolist()
     rot_dof, rot_axis = _public_slots(skeleton)
@@ -367,10 +368,27 @@ def fk_plan(skeleton: nn.Module, joints: Sequence[int], root_transform: Optional
         "am": torch.from_numpy(am.reshape(-1)).float(),
         "bigm": torch.from_numpy(bigm.reshape(2 * n + n_dof + n_bones, n * 16)).float(),
         "am_col": torch.from_numpy(am.reshape(n * 16, 1)).float(),
-        "bigm_t": torch.from_numpy(np.ascontiguousarray(bigm.reshape(2 * n + n_dof + n_bones, n * 16).T)).float(),
+        # the affine rows only (the last row of every transform is 0 0 0 1), node-major
+        "am_col12": torch.from_numpy(am[:, :3].reshape(n * 12, 1)).float(),
+        "bigm_t12": torch.from_numpy(np.ascontiguousarray(bigm[:, :, :3].reshape(-1, n * 12).T)).float(),
         "anc": torch.tensor(anc, dtype=torch.long).reshape(n_steps, n),
         "joint_node": joint_node, "n_nodes": n, "n_steps": n_steps,
     }
+
+
+def compose_affine(A: Tensor, C: Tensor) -> Tensor:
+    """Products `A[i] @ C[i]` of affine transforms stored batch-innermost.
+
+    Args:
+        A, C: (n, 3, 4, B) the top three rows of 4x4 transforms whose last row is 0 0 0 1.
+
+    Returns:
+        (n, 3, 4, B): three broadcast multiply-adds (no 4x4x4 product is materialised).
+    """
+    out = A[:, :, 0:1] * C[:, 0:1]
+    out.addcmul_(A[:, :, 1:2], C[:, 1:2]).addcmul_(A[:, :, 2:3], C[:, 2:3])
+    out[:, :, 3].add_(A[:, :, 3])
+    return out
 
 
 # ---------------------------------------------------------------------------- schedule
@@ -417,44 +435,44 @@ def stage_schedule(skeleton: nn.Module, stages: Sequence[Tuple[set, set]]) -> Li
 def foreground_points_fast(depth: Tensor, intrinsics: Tensor, stride: int, n_points: int) -> Tuple[Tensor, Tensor]:
     """`init.foreground_points` without its full-grid cumsum and search: identical points.
 
-    The t-th foreground grid pixel of a frame is row `start + t` of `nonzero(fg)`
-    (row-major, frame-major), so the evenly spaced subsample needs one pass over the
-    grid instead of a cumulative sum, a copy and a binary search per point.
+    The t-th foreground grid pixel of a frame is row `start + t` of the foreground's
+    (frame, row, col) list, so the evenly spaced subsample needs one pass over the grid
+    instead of a cumulative sum, a copy and a binary search per point.
 
     Args:
         depth: (B, H, W) float32 metres. intrinsics: (4,) fx, fy, cx, cy.
 
     Returns:
-        points (B, M, 3), count (B,) long; bit-identical to `foreground_points`.
+        points (B, 4, M) coordinate-major rows x, y, z, 1 (the layout `init.mean_shift_cm`
+        takes), count (B,) long; the points of `foreground_points`, bit for bit.
     """
-    B, H, W = depth.shape[0], depth.shape[1], depth.shape[2]
+    B = depth.shape[0]
     g = depth[:, ::stride, ::stride]
-    Wg = g.shape[2]
-    flat = g.reshape(B, -1)  # one strided pass; the tests below then run on the compact copy
-    fg = (flat > 0) & (flat < 50.0)
-    nz = torch.nonzero(fg)  # (N, 2): frame, grid position
-    if B == 1:
-        count = torch.full([1], nz.shape[0], dtype=torch.int64, device=depth.device)
-    else:
-        count = torch.bincount(nz[:, 0], minlength=B)
+    Hg, Wg = g.shape[1], g.shape[2]
+    # one comparison on the strided view (NaN fails it); the other half of
+    # `is_foreground` then runs on the few candidates only
+    cand = torch.nonzero((g < 50.0).reshape(-1)).squeeze(1)  # flat (frame, row, col) grid index, sorted
+    keep = torch.take(g, cand) > 0
+    if not bool(keep.all()):
+        cand = cand[keep]
+    N = cand.shape[0]
+    # one binary search per frame boundary
+    bounds = torch.searchsorted(cand, torch.arange(B + 1, dtype=torch.int64, device=depth.device) * (Hg * Wg))
+    count = bounds[1:] - bounds[:-1]
+    ones = torch.ones(B, 1, n_points, dtype=depth.dtype, device=depth.device)
+    if N == 0:
+        return torch.cat([torch.zeros(B, 3, n_points, dtype=depth.dtype, device=depth.device), ones], 1), count
     i = torch.arange(n_points, dtype=torch.int64, device=depth.device)
     t = ((2 * i + 1).unsqueeze(0) * count.unsqueeze(1)) // (2 * n_points)
-    N = nz.shape[0]
-    if N == 0:
-        pos = torch.zeros(B, n_points, dtype=torch.int64, device=depth.device)
-    else:
-        start = torch.cumsum(count, 0) - count
-        pos = nz[:, 1].index_select(0, (start.unsqueeze(1) + t).clamp(max=N - 1).view(-1)).view(B, n_points)
-    row = torch.div(pos, Wg, rounding_mode="floor")
-    col = pos - row * Wg
-    z = flat.gather(1, pos)
-    u = col.to(depth.dtype) * stride
+    pos = cand.index_select(0, (bounds[:-1].unsqueeze(1) + t).clamp(max=N - 1).view(-1)).view(B, 1, n_points)
+    z = torch.where((count > 0).view(B, 1, 1), torch.take(g, pos), torch.zeros(1, dtype=depth.dtype))
+    rc = pos % (Hg * Wg)
+    row = torch.div(rc, Wg, rounding_mode="floor")
+    u = (rc - row * Wg).to(depth.dtype) * stride
     v = row.to(depth.dtype) * stride
-    ok = (count > 0).unsqueeze(1)
-    z = torch.where(ok, z, torch.zeros_like(z))
     x = (u - intrinsics[2]) / intrinsics[0] * z
     y = (v - intrinsics[3]) / intrinsics[1] * z
-    return torch.stack([x, y, z], -1), count
+    return torch.cat([x, y, z, ones], 1), count
 
 
 # ---------------------------------------------------------------------------- modules
@@ -506,16 +524,19 @@ class FastStage(nn.Module):
         self.n_nodes = int(fk["n_nodes"])
         self.n_steps = int(fk["n_steps"])
         self.register_buffer("node_dof", fk["node_dof"])
-        self.register_buffer("am", fk["am_col"])
-        self.register_buffer("am_pad", fk_pad["am_col"])
+        # batch 1: (n_nodes, 4, 4) transforms from a row-vector product; larger batches:
+        # (n_nodes, 3, 4, B) affine rows from a column product
         self.register_buffer("am_row", fk["am_col"].reshape(1, -1).contiguous())
         self.register_buffer("am_pad_row", fk_pad["am_col"].reshape(1, -1).contiguous())
         self.register_buffer("bigm", fk["bigm"])
-        self.register_buffer("bigm_t", fk["bigm_t"])
+        self.register_buffer("am12", fk["am_col12"])
+        self.register_buffer("bigm_t12", fk["bigm_t12"])
         self.anc = [a.clone() for a in fk["anc"]]
-        # rows (r, a, c) of the flattened (n_nodes, 4, 4) transforms: entry (r, c) of anchor a
-        self.register_buffer("probe_rows", probe_rows.long().contiguous())
-        self.register_buffer("probe_rows_t", probe_rows.long().view(3, -1).contiguous())
+        # rows (r, a, c) of the flattened transforms: entry (r, c) of anchor a, in the
+        # (n_nodes, 4, 4) layout of batch 1 and the (n_nodes, 3, 4) layout of batches
+        rows16 = probe_rows.long()
+        self.register_buffer("probe_rows_t", rows16.view(3, -1).contiguous())
+        self.register_buffer("probe_rows", (torch.div(rows16, 16, rounding_mode="floor") * 12 + rows16 % 16).contiguous())
         P = int(A.shape[1])
         na4 = int(A.shape[0])
         self.n_probes = P
@@ -578,7 +599,11 @@ class FastStage(nn.Module):
         self.lin_beta = beta.float().reshape(()).clone()
 
     def frames(self, q: Tensor, zb: Tensor, padded: bool) -> Tensor:
-        """Camera-premultiplied world transforms (n_nodes, 4, 4, B) of the stage's FK nodes."""
+        """Camera-premultiplied world transforms of the stage's FK nodes.
+
+        Returns:
+            (n_nodes, 4, 4, 1) for one frame, (n_nodes, 3, 4, B) (affine rows) for more.
+        """
         B = q.shape[0]
         ang = q.index_select(1, self.node_dof)
         z = torch.cat([torch.sin(ang), torch.cos(ang), q, zb], 1)
@@ -590,9 +615,9 @@ class FastStage(nn.Module):
             for k in range(self.n_steps):
                 T3 = torch.bmm(T3.index_select(0, self.anc[k]), T3)
             return T3.view(self.n_nodes, 4, 4, 1)
-        T = torch.addmm(self.am_pad if padded else self.am, self.bigm_t, z.t()).view(self.n_nodes, 4, 4, B)
+        T = torch.addmm(self.am12, self.bigm_t12, z.t()).view(self.n_nodes, 3, 4, B)
         for k in range(self.n_steps):
-            T = (T.index_select(0, self.anc[k]).unsqueeze(3) * T.unsqueeze(1)).sum(2)
+            T = compose_affine(T.index_select(0, self.anc[k]), T)
         return T
 
     def probe(self, T: Tensor, depth_flat: Tensor, padded: bool, boff: Tensor) -> Tensor:
@@ -623,14 +648,17 @@ class FastStage(nn.Module):
         # (3 B, P) = M^T A: rows (coordinate, frame), so every frame's probes are contiguous and
         # read its own image consecutively
         na4 = self.A.shape[0]
-        Mt = T.view(self.n_nodes * 16, B).index_select(0, self.probe_rows).view(3, na4, B).transpose(1, 2)
+        Mt = T.view(self.n_nodes * 12, B).index_select(0, self.probe_rows).view(3, na4, B).transpose(1, 2)
         uvw = torch.mm(Mt.reshape(3 * B, na4), self.A).view(3, B, self.n_probes)
         w = uvw[2]
-        uv = torch.floor(uvw[0:2] / w.clamp_min(1e-6))
-        uvc = torch.clamp(uv, self.uv_lo_b, self.uv_hi_b)
-        inside = (uv == uvc).all(0) & (w > 1e-6)
-        lin = torch.add(uvc[0], uvc[1], alpha=self.width).long() + boff
-        d = torch.where(inside, torch.take(depth_flat, lin), torch.full_like(w, self.background))
+        # behind the camera w is clamped, so |u| is huge and the probe lands off the image
+        uv = torch.floor_(uvw[0:2] / w.clamp_min(1e-6))
+        u, v = uv[0], uv[1]
+        uc = u.clamp(0.0, self.width - 1.0)  # scalar bounds: much faster than tensor bounds
+        vc = v.clamp(0.0, self.height - 1.0)
+        inside = (uc == u).logical_and_(vc == v)
+        # a gather per frame row needs no frame offsets (and the index stays exact in float32)
+        d = torch.where(inside, depth_flat.gather(1, torch.add(uc, vc, alpha=self.width).long()), self.background)
         if self.feature_mode == 1:
             d = (d - w).clamp(-self.feature_clip, self.feature_clip)
         return d[:, : self.n_feat] - d[:, self.n_feat:]
@@ -801,13 +829,15 @@ class FastCascade(nn.Module):
         check_fk_plan(skel, full, list(range(self.n_joints)))
         self.fk_nodes, self.fk_steps = full["n_nodes"], full["n_steps"]
         self.register_buffer("fk_node_dof", full["node_dof"])
-        self.register_buffer("fk_am", full["am_col"])
         self.register_buffer("fk_am_row", full["am_col"].reshape(1, -1).contiguous())
         self.register_buffer("fk_bigm", full["bigm"])
-        self.register_buffer("fk_bigm_t", full["bigm_t"])
+        self.register_buffer("fk_am12", full["am_col12"])
+        self.register_buffer("fk_bigm_t12", full["bigm_t12"])
         self.fk_anc = [a.clone() for a in full["anc"]]
         self.register_buffer("fk_joint_rows", torch.tensor([full["joint_node"][j] * 16 + r * 4 + 3
                                                             for j in range(self.n_joints) for r in range(3)]))
+        self.register_buffer("fk_joint_rows12", torch.tensor([full["joint_node"][j] * 12 + r * 4 + 3
+                                                              for j in range(self.n_joints) for r in range(3)]))
 
         stages = list(model.stages)
         info = []
@@ -932,9 +962,10 @@ class FastCascade(nn.Module):
         if self.static_init:
             # shape-static twin (same points) for tracers that cannot follow nonzero (torch.export)
             pts, cnt = foreground_points(depth, self.intrinsics, self.init_stride, self.init_points)
+            mode = mean_shift(pts, self.init_bandwidth, self.init_iters)
         else:
-            pts, cnt = foreground_points_fast(depth, self.intrinsics, self.init_stride, self.init_points)
-        mode = mean_shift(pts, self.init_bandwidth, self.init_iters)
+            pts4, cnt = foreground_points_fast(depth, self.intrinsics, self.init_stride, self.init_points)
+            mode = mean_shift_cm(pts4, self.init_bandwidth, self.init_iters)
         return pose_from_mode(mode, cnt, self.a_pose, self.root_offset, self.default_root)
 
     @torch.jit.export
@@ -949,10 +980,10 @@ class FastCascade(nn.Module):
             for k in range(self.fk_steps):
                 T3 = torch.bmm(T3.index_select(0, self.fk_anc[k]), T3)
             return torch.take(T3, self.fk_joint_rows.view(1, self.n_joints, 3))
-        T = torch.addmm(self.fk_am, self.fk_bigm_t, z.t()).view(self.fk_nodes, 4, 4, B)
+        T = torch.addmm(self.fk_am12, self.fk_bigm_t12, z.t()).view(self.fk_nodes, 3, 4, B)
         for k in range(self.fk_steps):
-            T = (T.index_select(0, self.fk_anc[k]).unsqueeze(3) * T.unsqueeze(1)).sum(2)
-        return T.view(self.fk_nodes * 16, B).index_select(0, self.fk_joint_rows).t().reshape(B, self.n_joints, 3)
+            T = compose_affine(T.index_select(0, self.fk_anc[k]), T)
+        return T.view(self.fk_nodes * 12, B).index_select(0, self.fk_joint_rows12).t().reshape(B, self.n_joints, 3)
 
     def _bones(self, bones: Optional[Tensor], B: int) -> Tensor:
         b = self.default_bones if bones is None else bones.to(torch.float32)

@@ -10,7 +10,7 @@ from cascade_torch.cascade import CascadedPoseRegressor, LinearStageRegressor, S
 from cascade_torch.camera import Camera
 from cascade_torch.export import sample_frames
 from cascade_torch.features import sample_features
-from cascade_torch.init import foreground_points
+from cascade_torch.init import foreground_points, mean_shift, mean_shift_cm
 from cascade_torch.learners.forest import fit_forest
 from cascade_torch.runtime import (FastCascade, RuntimeBuildError, block_tables, check_fk_plan, fk_plan,
                                    forest_arrays, foreground_points_fast)
@@ -171,10 +171,19 @@ def test_fk_plan_matches_skeleton_with_camera_root():
 
 def test_foreground_points_fast_is_bit_identical(frames):
     intr = torch.tensor([365.5, 365.5, 255.5, 211.5])
-    for sel in (slice(0, 1), slice(3, 4), slice(0, 6)):
-        a, ca = foreground_points(frames[sel], intr, 2, 256)
-        b, cb = foreground_points_fast(frames[sel], intr, 2, 256)
-        assert torch.equal(a, b) and torch.equal(ca, cb)
+    odd = frames.clone()
+    odd[0, 200:210, 200:260] = 0.0  # missing readings inside the body
+    odd[1, 100:110, 200:260] = float("nan")
+    odd[2] = -1.0  # nothing valid
+    odd[3] = 100.0  # empty scene
+    for batch in (frames, odd):
+        for sel in (slice(0, 1), slice(2, 3), slice(3, 4), slice(0, 6)):
+            a, ca = foreground_points(batch[sel], intr, 2, 256)
+            b, cb = foreground_points_fast(batch[sel], intr, 2, 256)
+            # coordinate-major homogeneous rows x, y, z, 1
+            assert torch.equal(a, b[:, :3].transpose(1, 2)) and torch.equal(ca, cb)
+            assert bool((b[:, 3] == 1).all())
+            assert torch.equal(mean_shift(a), mean_shift_cm(b))
 
 
 def test_first_stage_skips_fused_stages(model, frames, scripted):
