@@ -446,7 +446,7 @@ def foreground_points_fast(depth: Tensor, intrinsics: Tensor, stride: int, n_poi
         points (B, 4, M) coordinate-major rows x, y, z, 1 (the layout `init.mean_shift_cm`
         takes), count (B,) long; the points of `foreground_points`, bit for bit.
     """
-    B = depth.shape[0]
+    B, H, W = depth.shape[0], depth.shape[1], depth.shape[2]
     g = depth[:, ::stride, ::stride]
     Hg, Wg = g.shape[1], g.shape[2]
     # one comparison on the strided view (NaN fails it); the other half of
@@ -465,11 +465,16 @@ def foreground_points_fast(depth: Tensor, intrinsics: Tensor, stride: int, n_poi
     i = torch.arange(n_points, dtype=torch.int64, device=depth.device)
     t = ((2 * i + 1).unsqueeze(0) * count.unsqueeze(1)) // (2 * n_points)
     pos = cand.index_select(0, (bounds[:-1].unsqueeze(1) + t).clamp(max=N - 1).view(-1)).view(B, 1, n_points)
-    z = torch.where((count > 0).view(B, 1, 1), torch.take(g, pos), torch.zeros(1, dtype=depth.dtype))
-    rc = pos % (Hg * Wg)
-    row = torch.div(rc, Wg, rounding_mode="floor")
-    u = (rc - row * Wg).to(depth.dtype) * stride
-    v = row.to(depth.dtype) * stride
+    # grid index -> frame, pixel row and column (a take from the strided view would
+    # recompute these per element, slower)
+    R = torch.div(pos, Wg, rounding_mode="floor")  # grid row over all frames
+    f = torch.div(R, Hg, rounding_mode="floor")
+    row = (R - f * Hg) * stride
+    col = (pos - R * Wg) * stride
+    z = torch.take(depth, f * (H * W) + row * W + col)
+    z = torch.where((count > 0).view(B, 1, 1), z, torch.zeros(1, dtype=depth.dtype))
+    u = col.to(depth.dtype)
+    v = row.to(depth.dtype)
     x = (u - intrinsics[2]) / intrinsics[0] * z
     y = (v - intrinsics[3]) / intrinsics[1] * z
     return torch.cat([x, y, z, ones], 1), count

@@ -176,10 +176,10 @@ def test_foreground_points_fast_is_bit_identical(frames):
     odd[1, 100:110, 200:260] = float("nan")
     odd[2] = -1.0  # nothing valid
     odd[3] = 100.0  # empty scene
-    for batch in (frames, odd):
+    for batch, stride in ((frames, 2), (odd, 2), (odd, 3)):  # 3 does not divide the image height
         for sel in (slice(0, 1), slice(2, 3), slice(3, 4), slice(0, 6)):
-            a, ca = foreground_points(batch[sel], intr, 2, 256)
-            b, cb = foreground_points_fast(batch[sel], intr, 2, 256)
+            a, ca = foreground_points(batch[sel], intr, stride, 256)
+            b, cb = foreground_points_fast(batch[sel], intr, stride, 256)
             # coordinate-major homogeneous rows x, y, z, 1
             assert torch.equal(a, b[:, :3].transpose(1, 2)) and torch.equal(ca, cb)
             assert bool((b[:, 3] == 1).all())
