@@ -446,12 +446,14 @@ def foreground_points_fast(depth: Tensor, intrinsics: Tensor, stride: int, n_poi
         points (B, 4, M) coordinate-major rows x, y, z, 1 (the layout `init.mean_shift_cm`
         takes), count (B,) long; the points of `foreground_points`, bit for bit.
     """
-    B, H, W = depth.shape[0], depth.shape[1], depth.shape[2]
-    g = depth[:, ::stride, ::stride]
+    B = depth.shape[0]
+    # a compact copy of the grid: copying the strided view and comparing the copy is
+    # faster than comparing the strided view, and later reads are plain takes
+    g = depth[:, ::stride, ::stride].contiguous()
     Hg, Wg = g.shape[1], g.shape[2]
-    # one comparison on the strided view (NaN fails it); the other half of
-    # `is_foreground` then runs on the few candidates only
-    cand = torch.nonzero((g < 50.0).reshape(-1)).squeeze(1)  # flat (frame, row, col) grid index, sorted
+    # one comparison (NaN fails it); the other half of `is_foreground` then runs on the
+    # few candidates only
+    cand = torch.nonzero((g < 50.0).view(-1)).squeeze(1)  # flat (frame, row, col) grid index, sorted
     keep = torch.take(g, cand) > 0
     if not bool(keep.all()):
         cand = cand[keep]
@@ -465,16 +467,10 @@ def foreground_points_fast(depth: Tensor, intrinsics: Tensor, stride: int, n_poi
     i = torch.arange(n_points, dtype=torch.int64, device=depth.device)
     t = ((2 * i + 1).unsqueeze(0) * count.unsqueeze(1)) // (2 * n_points)
     pos = cand.index_select(0, (bounds[:-1].unsqueeze(1) + t).clamp(max=N - 1).view(-1)).view(B, 1, n_points)
-    # grid index -> frame, pixel row and column (a take from the strided view would
-    # recompute these per element, slower)
+    z = torch.where((count > 0).view(B, 1, 1), torch.take(g, pos), torch.zeros(1, dtype=depth.dtype))
     R = torch.div(pos, Wg, rounding_mode="floor")  # grid row over all frames
-    f = torch.div(R, Hg, rounding_mode="floor")
-    row = (R - f * Hg) * stride
-    col = (pos - R * Wg) * stride
-    z = torch.take(depth, f * (H * W) + row * W + col)
-    z = torch.where((count > 0).view(B, 1, 1), z, torch.zeros(1, dtype=depth.dtype))
-    u = col.to(depth.dtype)
-    v = row.to(depth.dtype)
+    u = (pos - R * Wg).to(depth.dtype) * stride
+    v = (R % Hg).to(depth.dtype) * stride
     x = (u - intrinsics[2]) / intrinsics[0] * z
     y = (v - intrinsics[3]) / intrinsics[1] * z
     return torch.cat([x, y, z, ones], 1), count
