@@ -37,7 +37,7 @@ from . import BACKGROUND, __version__
 from .init import foreground_points, mean_shift, mean_shift_cm, pose_from_mode
 
 __all__ = ["FastCascade", "FastStage", "RuntimeBuildError", "forest_arrays", "block_tables", "fk_plan",
-           "stage_schedule"]
+           "stage_schedule", "compose_affine", "foreground_points_fast"]
 
 # Batches up to this size use the block-parallel forest evaluation; larger ones walk the
 # blocks level by level (fewer element operations per frame).
@@ -704,13 +704,14 @@ class FastStage(nn.Module):
         S = self.S
         ids = self.roots.expand(B, T)
         for _ in range(self.n_blocks_path):
-            r = ids.clamp(max=self.n_blocks) * S
-            h = torch.zeros_like(r)
+            # 1-based heap index h1 (children 2 h1 and 2 h1 + 1): one op per level to descend
+            r1 = ids.clamp(max=self.n_blocks) * S - 1
+            h1 = torch.ones_like(r1)
             for _l in range(self.L):
-                n = r + h
+                n = r1 + h1
                 go = X.gather(1, torch.take(self.bfeat, n)) > torch.take(self.bthr, n)
-                h = h * 2 + 1 + go.long()
-            ids = torch.take(self.bexit, torch.add(ids, h - S, alpha=self.n_blocks))
+                h1 = torch.add(go, h1, alpha=2)
+            ids = torch.take(self.bexit, torch.add(ids, h1 - (S + 1), alpha=self.n_blocks))
         return ids.reshape(B * T)
 
     def leaves(self, X: Tensor) -> Tensor:

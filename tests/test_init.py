@@ -45,6 +45,20 @@ def test_mean_shift_finds_the_dense_mode():
     assert torch.jit.script(mean_shift)(pts, 0.1, 20).allclose(m)
 
 
+def test_mean_shift_batched_matches_one_frame_at_a_time():
+    # many frames take the broadcast path, one frame the matmul path: same modes
+    g = torch.Generator().manual_seed(2)
+    pts = torch.randn(20, 257, 3, generator=g) * 0.3 + torch.tensor([0.0, 0.0, 2.5])
+    pts[:, :90] += torch.tensor([0.5, -0.2, 0.1])
+    many = mean_shift(pts, 0.15, 10)
+    one = torch.cat([mean_shift(pts[i: i + 1], 0.15, 10) for i in range(20)])
+    assert (many - one).abs().max() < 1e-5
+    # far from every point (all kernel weights underflow) the mode stays where it was
+    far = torch.zeros(1, 8, 3)
+    far[0, 0] = 1e3
+    assert torch.isfinite(mean_shift(far, 0.01, 3)).all()
+
+
 def test_initial_pose_places_root_near_truth(frames, skel):
     depth, q = frames
     q0, valid = initial_pose(depth, CAM, skel)

@@ -12,8 +12,8 @@ from cascade_torch.export import sample_frames
 from cascade_torch.features import sample_features
 from cascade_torch.init import foreground_points, mean_shift, mean_shift_cm
 from cascade_torch.learners.forest import fit_forest
-from cascade_torch.runtime import (FastCascade, RuntimeBuildError, block_tables, check_fk_plan, fk_plan,
-                                   forest_arrays, foreground_points_fast)
+from cascade_torch.runtime import (FastCascade, RuntimeBuildError, block_tables, check_fk_plan, compose_affine,
+                                   fk_plan, forest_arrays, foreground_points_fast)
 from cascade_torch.skeleton import Skeleton
 
 TOL = 1e-5
@@ -167,6 +167,18 @@ def test_fk_plan_matches_skeleton_with_camera_root():
     for joints in ([0], [6, 10, 14], list(range(24))):
         check_fk_plan(skel, fk_plan(skel, joints), joints)
         check_fk_plan(skel, fk_plan(skel, joints, K), joints, root_transform=K)
+
+
+def test_compose_affine_matches_4x4_products():
+    g = torch.Generator().manual_seed(0)
+    n, B = 5, 7
+    T = torch.eye(4).repeat(2, n, B, 1, 1)
+    T[:, :, :, :3, :] = torch.randn(2, n, B, 3, 4, generator=g)
+    want = T[0] @ T[1]  # (n, B, 4, 4)
+    got = compose_affine(T[0, :, :, :3].permute(0, 2, 3, 1), T[1, :, :, :3].permute(0, 2, 3, 1))
+    assert torch.allclose(got.permute(0, 3, 1, 2), want[:, :, :3], atol=1e-5)
+    assert torch.allclose(torch.jit.script(compose_affine)(T[0, :, :, :3].permute(0, 2, 3, 1),
+                                                           T[1, :, :, :3].permute(0, 2, 3, 1)), got)
 
 
 def test_foreground_points_fast_is_bit_identical(frames):
