@@ -54,6 +54,15 @@ def test_the_mocap_experiments_compose_and_validate(tmp_path):
     assert cfg.data.max_frames == 200000 and cfg.model.cascade.probe_radius == pytest.approx(0.1)
 
 
+def test_the_two_view_experiment_uses_bootstrapped_extra_trees(tmp_path):
+    cfg = _compose_exp(tmp_path, "mocap2v")
+    assert validate_train_config(cfg) is None
+    # out-of-bag state updates (the default) need bootstrap samples
+    assert cfg.learner.kind == "extra" and cfg.learner.bootstrap is True
+    assert cfg.model.cascade.state_update == "oob"
+    assert cfg.data.views_per_pose == 2 and cfg.learner.max_depth == 12 and cfg.learner.n_trees == 16
+
+
 @pytest.mark.parametrize("override, key", [
     ("learner.max_depth=-3", "learner.max_depth"),
     ("learner.n_trees=0", "learner.n_trees"),

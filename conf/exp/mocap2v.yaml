@@ -1,0 +1,29 @@
+# @package _global_
+# The cascade issue's setting within its 20-minute training budget: all shared motion
+# capture rendered twice (each view its own body and placement: about 42 K training
+# frames, whole clips held out for val and test), 16 extremely randomised trees
+# (scikit-learn's ExtraTreesRegressor, about 4x faster to fit than a random forest
+# here) of depth 12 per stage on bootstraps of 80 % of the frames, stages 5 / 10 / 5,
+# 1,600 features sampled per stage. Trains in about 11 minutes on 2 cores.
+#   python -m cascade_torch.train +exp=mocap2v [model.cascade.objective=joint_position]
+defaults:
+  - override /data: shared_mocap
+  - override /camera: kinect_v2
+  - override /learner: forest
+  - override /model/stages: s5_10_5
+
+data:
+  views_per_pose: 2
+  protocol: clip
+
+learner:
+  kind: extra
+  # bootstrap samples: the out-of-bag state updates need them
+  bootstrap: true
+  max_samples: 0.8
+  max_depth: 12
+  max_features: 0.15
+
+model:
+  cascade:
+    n_features: 1600
