@@ -254,21 +254,20 @@ def profile_stages(module: torch.nn.Module, frames: Tensor, repeats: int = 30) -
         zb = module.default_bones.unsqueeze(0)
         dp = torch.constant_pad_nd(d, [1, 1, 1, 1], 100.0).view(1, -1)
         rows.append({"part": "pad image", "stage": "-", "ms": t(lambda: torch.constant_pad_nd(d, [1, 1, 1, 1], 100.0))})
-        boff = torch.zeros(1, 1, dtype=torch.long)
         groups = module.meta.get("stage_groups", [])
         for i, st in enumerate(s.stages):
             name = "+".join(groups[i]) if i < len(groups) else str(i)
             T = st.frames(q, zb, True)
-            X = st.probe(T, dp, True, boff)
+            X = st.probe(T, dp, True)
             rows.append({"part": "FK", "stage": f"{i} {name}", "ms": t(lambda: st.frames(q, zb, True))})
-            rows.append({"part": "features", "stage": f"{i} {name}", "ms": t(lambda: st.probe(T, dp, True, boff))})
+            rows.append({"part": "features", "stage": f"{i} {name}", "ms": t(lambda: st.probe(T, dp, True))})
             if module.stages[i].kind == 0:
                 ids = st.leaves(X)
                 rows.append({"part": "forest", "stage": f"{i} {name}", "ms": t(lambda: st.leaves(X))})
                 rows.append({"part": "update", "stage": f"{i} {name}", "ms": t(lambda: st.update(q, ids))})
                 q = st.update(q, ids)
             else:
-                q = st(q, zb, dp, True, boff)
+                q = st(q, zb, dp, True)
         rows.append({"part": "final FK", "stage": "-", "ms": t(lambda: s.joints(q))})
     return rows
 

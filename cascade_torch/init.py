@@ -23,7 +23,6 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor
 
-from . import BACKGROUND
 from .features import CompactDepth, DepthSource, _intrinsics
 from .skeleton import Skeleton
 

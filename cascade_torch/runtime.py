@@ -544,8 +544,6 @@ class FastStage(nn.Module):
         self.n_feat = P // 2
         self.register_buffer("A", A.float().contiguous())
         self.register_buffer("uv_lo1", torch.zeros(2, 1))
-        self.register_buffer("uv_lo_b", torch.zeros(2, 1, 1))
-        self.register_buffer("uv_hi_b", torch.tensor([[[width - 1.0]], [[height - 1.0]]]))
         self.register_buffer("uv_hi1", torch.tensor([[width - 1.0], [height - 1.0]]))
         self.register_buffer("uv_hi_pad1", torch.tensor([[width + 1.0], [height + 1.0]]))
         self.register_buffer("lin_img", torch.tensor([[1.0, float(width)]]))
@@ -621,13 +619,12 @@ class FastStage(nn.Module):
             T = compose_affine(T.index_select(0, self.anc[k]), T)
         return T
 
-    def probe(self, T: Tensor, depth_flat: Tensor, padded: bool, boff: Tensor) -> Tensor:
+    def probe(self, T: Tensor, depth_flat: Tensor, padded: bool) -> Tensor:
         """(B, U) depth differences of the used features (a transposed view), from T.
 
         Args:
             T: from `frames`. depth_flat: (B, H W) or, when `padded` (batch 1 only),
-                (1, (H + 2)(W + 2)) with a background border. boff: (B, 1) long offsets of
-                each image in `depth_flat.view(-1)`.
+                (1, (H + 2)(W + 2)) with a background border.
         """
         B = T.shape[3]
         if B == 1:
@@ -667,8 +664,7 @@ class FastStage(nn.Module):
     def features(self, q: Tensor, zb: Tensor, depth: Tensor) -> Tensor:
         """(B, U) depth differences of the stage's used features under pose q; depth (B, H, W)."""
         B = q.shape[0]
-        boff = (torch.arange(B, device=q.device) * (self.height * self.width)).view(B, 1)
-        return self.probe(self.frames(q, zb, False), depth.reshape(B, -1), False, boff)
+        return self.probe(self.frames(q, zb, False), depth.reshape(B, -1), False)
 
     def _leaves_blocks(self, X: Tensor) -> Tensor:
         """Leaf state (B * T,) by evaluating each tree's current block at once (small batches)."""
@@ -729,9 +725,9 @@ class FastStage(nn.Module):
         vals = self.leaf_value.index_select(0, ids - self.base).view(B, self.n_trees * self.n_out)
         return torch.addmm(q, vals, self.out_map)
 
-    def forward(self, q: Tensor, zb: Tensor, depth_flat: Tensor, padded: bool, boff: Tensor) -> Tensor:
-        """One fused stage: q (B, 38) -> q (B, 38); `depth_flat`, `padded`, `boff` as in `probe`."""
-        X = self.probe(self.frames(q, zb, padded), depth_flat, padded, boff)
+    def forward(self, q: Tensor, zb: Tensor, depth_flat: Tensor, padded: bool) -> Tensor:
+        """One fused stage: q (B, 38) -> q (B, 38); `depth_flat`, `padded` as in `probe`."""
+        X = self.probe(self.frames(q, zb, padded), depth_flat, padded)
         if self.kind == 1:
             step = torch.addmm(self.lin_b, X.clamp(-10.0, 10.0), self.lin_w_x)
             return q.index_add(1, self.lin_dofs, self.lin_beta * step)
@@ -1051,11 +1047,10 @@ class FastCascade(nn.Module):
             depth_flat = torch.constant_pad_nd(depth, [1, 1, 1, 1], self.background).view(B, -1)
         else:
             depth_flat = depth.reshape(B, self.height * self.width)
-        boff = (torch.arange(B, device=depth.device) * (self.height * self.width)).view(B, 1)
         q = q0
         for i, st in enumerate(self.stages):
             if i >= first_stage:
-                q = st(q, zb, depth_flat, padded, boff)
+                q = st(q, zb, depth_flat, padded)
         if q_init is None:
             q = torch.where(valid.view(B, 1), q, q0)
         return q, self.joints(q, zb)
