@@ -2,9 +2,10 @@
 # The cascade issue's setting within its 20-minute training budget: all shared motion
 # capture rendered twice (each view its own body and placement: about 42 K training
 # frames, whole clips held out for val and test), 16 extremely randomised trees
-# (scikit-learn's ExtraTreesRegressor, about 4x faster to fit than a random forest
+# (scikit-learn's ExtraTreesRegressor, about 5x faster to fit than a random forest
 # here) of depth 12 per stage on bootstraps of 80 % of the frames, stages 5 / 10 / 5,
-# 1,600 features sampled per stage. Trains in about 11 minutes on 2 cores.
+# 1,600 features sampled per stage. Trains in 11-15 minutes on 2 cores (joint_position
+# to pose_gradient), after a first run has built the two-view dataset.
 #   python -m cascade_torch.train +exp=mocap2v [model.cascade.objective=joint_position]
 defaults:
   - override /data: shared_mocap
