@@ -51,7 +51,7 @@ from .features import (FEATURE_MODES, CompactDepth, DepthSource, FeatureSpec, _i
                        features_from_image, probe_matrix, sample_features, source_len, source_select)
 from .init import (DEFAULT_ROOT, fit_root_offset, foreground_points, mean_shift, pose_from_mode, root_mode)
 from .metrics import group_errors_cm
-from .objectives import (OBJECTIVES, PRECONDITIONERS, TARGETS, Objective, line_search, make_objective,
+from .objectives import (GN_PRIORS, OBJECTIVES, PRECONDITIONERS, TARGETS, Objective, line_search, make_objective,
                          root_frame_from_joints, step_loss)
 from .skeleton import Skeleton
 
@@ -87,6 +87,8 @@ class CascadeConfig:
             consistent with target="stage"; then only that loss is monotone).
         gn_damping: Levenberg-Marquardt damping of precondition="gauss_newton".
         gn_iters: Gauss-Newton steps summed into each target of precondition="gauss_newton".
+        gn_prior: "zero" or "truth": what the Gauss-Newton damping pulls towards
+            (objectives.PoseGradient).
         line_search_beta0: first trial step of a group's first line search (later
             stages start from the previous beta of their group).
         line_search_rel_tol: relative accuracy of beta at which Brent's method stops.
@@ -127,6 +129,7 @@ class CascadeConfig:
     line_search_loss: str = "full"
     gn_damping: float = 0.01
     gn_iters: int = 5
+    gn_prior: str = "zero"
     line_search_beta0: float = 1.0
     line_search_rel_tol: float = 1e-3
     init_bandwidth: float = 0.1
@@ -156,6 +159,8 @@ class CascadeConfig:
             bad("precondition", f"one of {list(PRECONDITIONERS)}")
         if self.target not in TARGETS:
             bad("target", f"one of {list(TARGETS)}")
+        if self.gn_prior not in GN_PRIORS:
+            bad("gn_prior", f"one of {list(GN_PRIORS)}")
         if self.init_pose not in ("a_pose", "mean"):
             bad("init_pose", "'a_pose' or 'mean'")
         if self.feature_mode not in FEATURE_MODES:
@@ -664,7 +669,7 @@ class CascadeFitter:
         self.learner = learner
         self.skeleton = skeleton if skeleton is not None else Skeleton.default()
         self.objective = make_objective(cfg.objective, self.skeleton, cfg.precondition, cfg.target, cfg.gn_damping,
-                                        cfg.gn_iters)
+                                        cfg.gn_iters, cfg.gn_prior)
         self.train = _as_frameset(train)
         self.val = _as_frameset(val)
         if self.train is None or len(self.train) == 0:

@@ -34,6 +34,7 @@ from .skeleton import Skeleton
 OBJECTIVES: Tuple[str, ...] = ("pose_gradient", "joint_position", "euler")
 PRECONDITIONERS: Tuple[str, ...] = ("none", "jacobi", "gauss_newton")
 TARGETS: Tuple[str, ...] = ("full", "stage")
+GN_PRIORS: Tuple[str, ...] = ("zero", "truth")
 
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0  # 0.618...
 
@@ -338,6 +339,10 @@ class PoseGradient(Objective):
             Levenberg-Marquardt damped).
         damping: the Levenberg-Marquardt factor of "gauss_newton".
         gn_iters: Gauss-Newton steps summed into the target of "gauss_newton".
+        gn_prior: what the damping pulls each step towards: "zero" (Levenberg-Marquardt)
+            or "truth" (the angle residual `q* - q` of the stage's DOF). They differ where
+            the joints cannot see a DOF (a straight arm's twist): "zero" leaves it where it
+            is, "truth" moves it to its true value, which the next joint's bend needs.
         target: "full": the residual against the true joints `J(q*)` (Eq. 3 read
             literally); "stage": against `J(q with the stage's DOF set to q*)`, the
             stage's own ground truth `q^{s,*}` of Algorithm 1, line 3 (the other
@@ -349,8 +354,11 @@ class PoseGradient(Objective):
     name = "pose_gradient"
 
     def __init__(self, skeleton: Skeleton, precondition: str = "none", target: str = "full",
-                 damping: float = 0.1, gn_iters: int = 1) -> None:
+                 damping: float = 0.1, gn_iters: int = 1, gn_prior: str = "zero") -> None:
         super().__init__(skeleton)
+        if gn_prior not in GN_PRIORS:
+            raise ValueError(f"gn_prior must be one of {GN_PRIORS}, got {gn_prior!r}")
+        self.gn_prior = gn_prior
         if not damping >= 0:
             raise ValueError(f"damping must be >= 0, got {damping}")
         if isinstance(gn_iters, bool) or not isinstance(gn_iters, int) or gn_iters < 1:
@@ -370,8 +378,13 @@ class PoseGradient(Objective):
         return -self.skeleton.jacobian_t(state, bones, res)
 
     def gauss_newton(self, state: Tensor, bones: Tensor, gt_joints: Tensor, dims: Tensor,
-                     chunk: int = 4096) -> Tensor:
-        """Damped Gauss-Newton step on `dims` per frame: (B, D), float64 solve."""
+                     chunk: int = 4096, prior: Optional[Tensor] = None) -> Tensor:
+        """Damped Gauss-Newton step on `dims` per frame: (B, D), float64 solve.
+
+        Args:
+            prior: (B, D) step the damping term pulls towards (None: zero), i.e. the
+                minimiser of `|J_s dq + r|^2 + (dq - prior)^T Lambda (dq - prior)`.
+        """
         B = state.shape[0]
         out = torch.empty(B, dims.numel(), dtype=state.dtype)
         buf = self._jacobian_buffer(state, chunk)
@@ -387,8 +400,11 @@ class PoseGradient(Objective):
             # joints cannot see (a head or a straight arm twisting about its own axis): the
             # Levenberg floor keeps those steps ~0 instead of noise divided by ~0.
             floor = GN_FLOOR * d.mean(1, keepdim=True)
-            H = H + torch.diag_embed(self.damping * (d + floor) + 1e-12)
-            out[s: s + chunk] = torch.linalg.solve(H, -(Js.transpose(1, 2) @ r)).squeeze(-1).to(state.dtype)
+            lam = self.damping * (d + floor) + 1e-12
+            rhs = -(Js.transpose(1, 2) @ r)
+            if prior is not None:
+                rhs = rhs + (lam * prior[s: s + chunk].double()).unsqueeze(-1)
+            out[s: s + chunk] = torch.linalg.solve(H + torch.diag_embed(lam), rhs).squeeze(-1).to(state.dtype)
         return out
 
     def target(self, state: Tensor, state_star: Tensor, bones: Tensor, dims: Tensor,
@@ -401,9 +417,13 @@ class PoseGradient(Objective):
             gt = self.skeleton.joints(state_star, bones) if gt_joints is None else gt_joints
         if self.precondition == "gauss_newton":
             # several steps follow the arc of a large rotation instead of its tangent
-            total = self.gauss_newton(state, bones, gt, dims)
-            for _ in range(self.gn_iters - 1):
-                total = total + self.gauss_newton(self.apply(state, dims, total), bones, gt, dims)
+            total = torch.zeros(state.shape[0], dims.numel(), dtype=state.dtype)
+            for _ in range(self.gn_iters):
+                cur = self.apply(state, dims, total)
+                prior = None
+                if self.gn_prior == "truth":
+                    prior = EulerResidual.residual(cur, state_star, dims)
+                total = total + self.gauss_newton(cur, bones, gt, dims, prior=prior)
             return total
         g = self.gradient(state, bones, gt)[:, dims]
         if self.precondition == "jacobi":
@@ -418,7 +438,12 @@ class EulerResidual(Objective):
 
     def target(self, state: Tensor, state_star: Tensor, bones: Tensor, dims: Tensor,
                gt_joints: Optional[Tensor] = None) -> Tensor:
-        d = (state_star - state)[:, dims]
+        return self.residual(state, state_star, dims)
+
+    @staticmethod
+    def residual(state: Tensor, state_star: Tensor, dims: Tensor) -> Tensor:
+        """`q* - q` on `dims` (B, D), angles wrapped to (-pi, pi]."""
+        d = (state_star.to(state.dtype) - state)[:, dims]
         rot = dims >= 3
         return torch.where(rot.unsqueeze(0), wrap_angle(d), d)
 
@@ -458,11 +483,11 @@ class JointPosition(Objective):
 
 
 def make_objective(name: str, skeleton: Skeleton, precondition: str = "none", target: str = "full",
-                   damping: float = 0.1, gn_iters: int = 1) -> Objective:
+                   damping: float = 0.1, gn_iters: int = 1, gn_prior: str = "zero") -> Objective:
     """The objective called `name` (one of `OBJECTIVES`); `precondition`, `target`,
-    `damping` and `gn_iters` apply to pose_gradient."""
+    `damping`, `gn_iters` and `gn_prior` apply to pose_gradient."""
     if name == "pose_gradient":
-        return PoseGradient(skeleton, precondition, target, damping, gn_iters)
+        return PoseGradient(skeleton, precondition, target, damping, gn_iters, gn_prior)
     if name == "euler":
         return EulerResidual(skeleton)
     if name == "joint_position":

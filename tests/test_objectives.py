@@ -232,3 +232,26 @@ def test_gauss_newton_ignores_dof_the_joints_cannot_see(skel):
     assert y[:, col].abs().max() < 1e-3
     ub = dims.tolist().index(skel.dof_names.index("upperback_rx"))
     assert torch.allclose(y[:, ub], torch.full((8,), 0.1, dtype=y.dtype), atol=0.015)  # damped: a bit short
+
+
+def test_gauss_newton_truth_prior_recovers_what_the_joints_cannot_see(skel):
+    """gn_prior="truth" damps towards q* - q: the unseen head twist gets its true value
+    and the observable DOF the same step as with the zero prior."""
+    q, _ = _poses(skel, 8, 4)
+    head_ry = skel.dof_names.index("head_ry")
+    q[:, [skel.dof_names.index("head_rx"), skel.dof_names.index("head_rz")]] = 0.0
+    q_star = q.clone()
+    q_star[:, head_ry] += 0.5
+    q_star[:, skel.dof_names.index("upperback_rx")] += 0.1
+    bones = skel.default_bones().double()
+    dims = torch.tensor(skel.groups["torso"])
+    zero = PoseGradient(skel, "gauss_newton", "stage", damping=0.01, gn_iters=5).target(q, q_star, bones, dims)
+    truth = PoseGradient(skel, "gauss_newton", "stage", damping=0.01, gn_iters=5,
+                         gn_prior="truth").target(q, q_star, bones, dims)
+    col = dims.tolist().index(head_ry)
+    assert torch.allclose(truth[:, col], torch.full((8,), 0.5, dtype=truth.dtype), atol=1e-3)
+    ub = dims.tolist().index(skel.dof_names.index("upperback_rx"))
+    assert torch.allclose(truth[:, ub], torch.full((8,), 0.1, dtype=truth.dtype), atol=1e-3)
+    assert (truth[:, ub] - 0.1).abs().max() <= (zero[:, ub] - 0.1).abs().max() + 1e-9
+    with pytest.raises(ValueError, match="gn_prior"):
+        PoseGradient(skel, gn_prior="previous")

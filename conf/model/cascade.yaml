@@ -22,6 +22,9 @@ cascade:
   # damping (measured on the shared mocap at 2/3/2 stages: 5 steps at 0.01 beat 1 at 0.1).
   gn_iters: 5
   gn_damping: 0.01
+  # What that damping pulls towards: "zero" (Levenberg-Marquardt) or "truth" (q* - q of
+  # the stage's DOF, which fixes the twists the joints cannot see, e.g. of a straight arm).
+  gn_prior: zero
   # "joint_metric": scale each target column by how far a unit of its DOF moves the
   # joints before fitting (measured: 12.3 -> 10.9 cm pose_gradient, 8.0 cm euler on the
   # shared mocap at 2/3/2 stages); "none": raw units, the paper verbatim.
