@@ -418,8 +418,8 @@ class PoseGradient(Objective):
         if self.precondition == "gauss_newton":
             # several steps follow the arc of a large rotation instead of its tangent
             total = torch.zeros(state.shape[0], dims.numel(), dtype=state.dtype)
-            for _ in range(self.gn_iters):
-                cur = self.apply(state, dims, total)
+            for k in range(self.gn_iters):
+                cur = state if k == 0 else self.apply(state, dims, total)
                 prior = None
                 if self.gn_prior == "truth":
                     prior = EulerResidual.residual(cur, state_star, dims)
