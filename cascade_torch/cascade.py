@@ -51,7 +51,7 @@ from .features import (FEATURE_MODES, CompactDepth, DepthSource, FeatureSpec, _i
                        features_from_image, probe_matrix, sample_features, source_len, source_select)
 from .init import (DEFAULT_ROOT, fit_root_offset, foreground_points, mean_shift, pose_from_mode, root_mode)
 from .metrics import group_errors_cm
-from .objectives import (GN_PRIORS, OBJECTIVES, PRECONDITIONERS, TARGETS, Objective, line_search, make_objective,
+from .objectives import (FEATURE_FRAMES, GN_PRIORS, OBJECTIVES, PRECONDITIONERS, TARGETS, Objective, line_search, make_objective,
                          root_frame_from_joints, step_loss)
 from .skeleton import Skeleton
 
@@ -76,6 +76,11 @@ class CascadeConfig:
         probe_radius: the limbs' probe-ball radius of Eq. 8, metres.
         unary_fraction: share of unary (i = j) features.
         feature_mode: "depth_difference" (Eq. 6) or "relative" (features.combine_probes).
+        feature_frame: what turns a probe's canonical offset into the camera frame for the
+            angle objectives: "joint" (the joint's world transform under the current q,
+            Eq. 7) or "root" (the root's rotation and the joint's position: the offset
+            turns with the body, not with the limb's current, possibly wrong, angles; the
+            joint-position objective always indexes this way).
         feature_clip: clamp of the relative features, metres.
         precondition: "none" (paper), "jacobi" or "gauss_newton" (pose_gradient only,
             see objectives.py).
@@ -122,6 +127,7 @@ class CascadeConfig:
     probe_radius: float = 0.1
     unary_fraction: float = 0.5
     feature_mode: str = "relative"
+    feature_frame: str = "joint"
     feature_clip: float = 0.5
     precondition: str = "gauss_newton"
     target: str = "stage"
@@ -165,6 +171,8 @@ class CascadeConfig:
             bad("init_pose", "'a_pose' or 'mean'")
         if self.feature_mode not in FEATURE_MODES:
             bad("feature_mode", f"one of {list(FEATURE_MODES)}")
+        if self.feature_frame not in FEATURE_FRAMES:
+            bad("feature_frame", f"one of {list(FEATURE_FRAMES)}")
         if self.target_weight not in ("none", "joint_metric"):
             bad("target_weight", "'none' or 'joint_metric'")
         if self.state_update not in ("in_sample", "oob"):
@@ -355,10 +363,12 @@ class CascadedPoseRegressor(nn.Module):
         root_offset: (3,) mode -> root offset of the initialisation.
         init_q: (38,) initial pose (default `skeleton.a_pose()`; the root part is replaced).
         init: dict with `bandwidth`, `iters`, `stride`, `n_points`.
-        config: the `CascadeConfig` dict (stored in checkpoints).
+        config: the `CascadeConfig` dict (stored in checkpoints); its `feature_frame`
+            says how the stages index their features.
     """
 
     objective: str
+    feature_frame: str
     height: int
     width: int
     init_bandwidth: float
@@ -391,6 +401,9 @@ class CascadedPoseRegressor(nn.Module):
         self.init_stride = int(ini["stride"])
         self.init_points = int(ini["n_points"])
         self.config_dict: Dict[str, Any] = dict(config or {})
+        self.feature_frame = str(self.config_dict.get("feature_frame", "joint"))
+        if self.feature_frame not in FEATURE_FRAMES:
+            raise ValueError(f"feature_frame must be one of {list(FEATURE_FRAMES)}, got {self.feature_frame!r}")
         names = self.skeleton.joint_names
         self.j_lf, self.j_rf = names.index("lfemur"), names.index("rfemur")
         self.j_root, self.j_ub = names.index("root"), names.index("upperback")
@@ -438,6 +451,8 @@ class CascadedPoseRegressor(nn.Module):
         q = q0
         for stage in self.stages:
             R, p = self.skeleton.frames(q, b)
+            if self.feature_frame == "root":
+                R = R[:, self.j_root: self.j_root + 1].expand(-1, R.shape[1], -1, -1)
             q = q.index_add(1, stage.dofs, stage(depth, R, p, self.intrinsics))
         q = torch.where(valid.view(B, 1), q, q0)
         return q, self.skeleton.joints(q, b), valid
@@ -669,7 +684,7 @@ class CascadeFitter:
         self.learner = learner
         self.skeleton = skeleton if skeleton is not None else Skeleton.default()
         self.objective = make_objective(cfg.objective, self.skeleton, cfg.precondition, cfg.target, cfg.gn_damping,
-                                        cfg.gn_iters, cfg.gn_prior)
+                                        cfg.gn_iters, cfg.gn_prior, cfg.feature_frame)
         self.train = _as_frameset(train)
         self.val = _as_frameset(val)
         if self.train is None or len(self.train) == 0:

@@ -35,6 +35,7 @@ OBJECTIVES: Tuple[str, ...] = ("pose_gradient", "joint_position", "euler")
 PRECONDITIONERS: Tuple[str, ...] = ("none", "jacobi", "gauss_newton")
 TARGETS: Tuple[str, ...] = ("full", "stage")
 GN_PRIORS: Tuple[str, ...] = ("zero", "truth")
+FEATURE_FRAMES: Tuple[str, ...] = ("joint", "root")
 
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0  # 0.618...
 
@@ -259,13 +260,18 @@ class Objective:
 
     Args:
         skeleton: the kinematic skeleton (FK and Jacobians go through it).
+        feature_frame: "joint" (features indexed by each joint's world transform, Eq. 7)
+            or "root" (by the root's rotation and the joint's position); see `frames`.
     """
 
     name: str = ""
     state_is_q: bool = True
 
-    def __init__(self, skeleton: Skeleton) -> None:
+    def __init__(self, skeleton: Skeleton, feature_frame: str = "joint") -> None:
+        if feature_frame not in FEATURE_FRAMES:
+            raise ValueError(f"feature_frame must be one of {FEATURE_FRAMES}, got {feature_frame!r}")
         self.skeleton = skeleton
+        self.feature_frame = feature_frame
 
     def jacobi_scale(self, state: Tensor, bones: Tensor, dims: Tensor, chunk: int = 4096) -> Tensor:
         """Mean over the batch of diag(J^T J) on `dims`, for q states: (D,) float64."""
@@ -300,8 +306,15 @@ class Objective:
         return self.skeleton.joints(state, bones)
 
     def frames(self, state: Tensor, bones: Tensor) -> Tuple[Tensor, Tensor]:
-        """Joint frames (R (B, J, 3, 3), p (B, J, 3)) that index the features."""
-        return self.skeleton.frames(state, bones)
+        """Joint frames (R (B, J, 3, 3), p (B, J, 3)) that index the features.
+
+        With `feature_frame="root"` every joint gets the root's rotation (all joint frames
+        are the identity at q = 0, so the canonical offsets keep their meaning)."""
+        R, p = self.skeleton.frames(state, bones)
+        if self.feature_frame == "root":
+            r = self.skeleton.joint_names.index("root")
+            R = R[:, r: r + 1].expand(-1, R.shape[1], -1, -1)
+        return R, p
 
     def dims(self, group: str) -> List[int]:
         """Indices into the flat state that a stage of `group` regresses."""
@@ -354,8 +367,8 @@ class PoseGradient(Objective):
     name = "pose_gradient"
 
     def __init__(self, skeleton: Skeleton, precondition: str = "none", target: str = "full",
-                 damping: float = 0.1, gn_iters: int = 1, gn_prior: str = "zero") -> None:
-        super().__init__(skeleton)
+                 damping: float = 0.1, gn_iters: int = 1, gn_prior: str = "zero", feature_frame: str = "joint") -> None:
+        super().__init__(skeleton, feature_frame)
         if gn_prior not in GN_PRIORS:
             raise ValueError(f"gn_prior must be one of {GN_PRIORS}, got {gn_prior!r}")
         self.gn_prior = gn_prior
@@ -483,13 +496,15 @@ class JointPosition(Objective):
 
 
 def make_objective(name: str, skeleton: Skeleton, precondition: str = "none", target: str = "full",
-                   damping: float = 0.1, gn_iters: int = 1, gn_prior: str = "zero") -> Objective:
+                   damping: float = 0.1, gn_iters: int = 1, gn_prior: str = "zero",
+                   feature_frame: str = "joint") -> Objective:
     """The objective called `name` (one of `OBJECTIVES`); `precondition`, `target`,
-    `damping`, `gn_iters` and `gn_prior` apply to pose_gradient."""
+    `damping`, `gn_iters` and `gn_prior` apply to pose_gradient, `feature_frame` to the
+    angle objectives (joint_position always indexes by the root-aligned frame)."""
     if name == "pose_gradient":
-        return PoseGradient(skeleton, precondition, target, damping, gn_iters, gn_prior)
+        return PoseGradient(skeleton, precondition, target, damping, gn_iters, gn_prior, feature_frame)
     if name == "euler":
-        return EulerResidual(skeleton)
+        return EulerResidual(skeleton, feature_frame)
     if name == "joint_position":
         return JointPosition(skeleton)
     raise ValueError(f"unknown objective {name!r}; expected one of {list(OBJECTIVES)}")

@@ -37,7 +37,7 @@ from . import BACKGROUND, __version__
 from .init import foreground_points, mean_shift, mean_shift_cm, pose_from_mode
 
 __all__ = ["FastCascade", "FastStage", "RuntimeBuildError", "forest_arrays", "block_tables", "fk_plan",
-           "stage_schedule", "compose_affine", "foreground_points_fast"]
+           "stage_schedule", "compose_affine", "grid_rays", "foreground_points_fast"]
 
 # Batches up to this size use the block-parallel forest evaluation; larger ones walk the
 # blocks level by level (fewer element operations per frame).
@@ -432,7 +432,27 @@ def stage_schedule(skeleton: nn.Module, stages: Sequence[Tuple[set, set]]) -> Li
 
 
 # ---------------------------------------------------------------------------- init
-def foreground_points_fast(depth: Tensor, intrinsics: Tensor, stride: int, n_points: int) -> Tuple[Tensor, Tensor]:
+def grid_rays(intrinsics: Tensor, height: int, width: int, stride: int) -> Tensor:
+    """Per grid pixel of `foreground_points`, the factors that turn a depth into x and y.
+
+    Computed with the same float32 operations as `foreground_points`, so
+    `rays[0, l] * z` is its x, bit for bit (and `rays[1, l] * z` its y).
+
+    Args:
+        intrinsics: (4,) fx, fy, cx, cy. height, width: the image. stride: grid spacing.
+
+    Returns:
+        (2, Hg * Wg) float32, Hg = ceil(height / stride), Wg = ceil(width / stride).
+    """
+    Hg, Wg = -(-height // stride), -(-width // stride)
+    u = torch.arange(Wg, dtype=torch.float32) * stride
+    v = torch.arange(Hg, dtype=torch.float32) * stride
+    x = (u - intrinsics[2]) / intrinsics[0]
+    y = (v - intrinsics[3]) / intrinsics[1]
+    return torch.stack([x.unsqueeze(0).expand(Hg, Wg), y.unsqueeze(1).expand(Hg, Wg)]).reshape(2, Hg * Wg)
+
+
+def foreground_points_fast(depth: Tensor, rays: Tensor, stride: int, n_points: int) -> Tuple[Tensor, Tensor]:
     """`init.foreground_points` without its full-grid cumsum and search: identical points.
 
     The t-th foreground grid pixel of a frame is row `start + t` of the foreground's
@@ -440,7 +460,8 @@ def foreground_points_fast(depth: Tensor, intrinsics: Tensor, stride: int, n_poi
     instead of a cumulative sum, a copy and a binary search per point.
 
     Args:
-        depth: (B, H, W) float32 metres. intrinsics: (4,) fx, fy, cx, cy.
+        depth: (B, H, W) float32 metres. rays: (2, Hg Wg) from `grid_rays` for this
+            image size and stride.
 
     Returns:
         points (B, 4, M) coordinate-major rows x, y, z, 1 (the layout `init.mean_shift_cm`
@@ -450,7 +471,7 @@ def foreground_points_fast(depth: Tensor, intrinsics: Tensor, stride: int, n_poi
     # a compact copy of the grid: copying the strided view and comparing the copy is
     # faster than comparing the strided view, and later reads are plain takes
     g = depth[:, ::stride, ::stride].contiguous()
-    Hg, Wg = g.shape[1], g.shape[2]
+    G = g.shape[1] * g.shape[2]
     # one comparison (NaN fails it); the other half of `is_foreground` then runs on the
     # few candidates only
     cand = torch.nonzero((g < 50.0).view(-1)).squeeze(1)  # flat (frame, row, col) grid index, sorted
@@ -459,7 +480,7 @@ def foreground_points_fast(depth: Tensor, intrinsics: Tensor, stride: int, n_poi
         cand = cand[keep]
     N = cand.shape[0]
     # one binary search per frame boundary
-    bounds = torch.searchsorted(cand, torch.arange(B + 1, dtype=torch.int64, device=depth.device) * (Hg * Wg))
+    bounds = torch.searchsorted(cand, torch.arange(B + 1, dtype=torch.int64, device=depth.device) * G)
     count = bounds[1:] - bounds[:-1]
     ones = torch.ones(B, 1, n_points, dtype=depth.dtype, device=depth.device)
     if N == 0:
@@ -468,11 +489,11 @@ def foreground_points_fast(depth: Tensor, intrinsics: Tensor, stride: int, n_poi
     t = ((2 * i + 1).unsqueeze(0) * count.unsqueeze(1)) // (2 * n_points)
     pos = cand.index_select(0, (bounds[:-1].unsqueeze(1) + t).clamp(max=N - 1).view(-1)).view(B, 1, n_points)
     z = torch.where((count > 0).view(B, 1, 1), torch.take(g, pos), torch.zeros(1, dtype=depth.dtype))
-    R = torch.div(pos, Wg, rounding_mode="floor")  # grid row over all frames
-    u = (pos - R * Wg).to(depth.dtype) * stride
-    v = (R % Hg).to(depth.dtype) * stride
-    x = (u - intrinsics[2]) / intrinsics[0] * z
-    y = (v - intrinsics[3]) / intrinsics[1] * z
+    # grid pixel within its frame (a frame without foreground reads its neighbour's: z = 0
+    # there); table lookups instead of integer division
+    local = (pos - (torch.arange(B, dtype=torch.int64, device=depth.device) * G).view(B, 1, 1)).clamp(0, G - 1)
+    x = torch.take(rays[0], local) * z
+    y = torch.take(rays[1], local) * z
     return torch.cat([x, y, z, ones], 1), count
 
 
@@ -817,6 +838,7 @@ class FastCascade(nn.Module):
         self.bone_names = list(skel.bone_names)
         self.n_dof, self.n_joints, self.n_bones = len(self.dof_names), len(self.joint_names), len(self.bone_names)
         self.register_buffer("intrinsics", model.intrinsics.detach().clone().float())
+        self.register_buffer("init_rays", grid_rays(self.intrinsics, self.height, self.width, self.init_stride))
         self.register_buffer("default_bones", model.default_bones.detach().clone().float())
         self.register_buffer("a_pose", model.a_pose.detach().clone().float())
         self.register_buffer("root_offset", model.root_offset.detach().clone().float())
@@ -873,12 +895,13 @@ class FastCascade(nn.Module):
         self.meta = {"stage_groups": [[stages[j].group for j in g] for g in groups],
                      "fused_from": [g for g in groups]}
         for g in groups:
-            self.stages.append(self._build_stage([info[j] for j in g], skel, K4, small_batch, block_depth))
+            self.stages.append(self._build_stage([info[j] for j in g], skel, K4, small_batch, block_depth,
+                                                 getattr(model, "feature_frame", "joint") == "root"))
         return self
 
     @torch.jit.unused
     def _build_stage(self, parts: List[Dict[str, Any]], skel: nn.Module, K4: Tensor, small_batch: int,
-                     block_depth: Optional[int]) -> FastStage:
+                     block_depth: Optional[int], root_frame: bool = False) -> FastStage:
         anchors = sorted(set().union(*[set(p["anchors"]) for p in parts]))
         fx, fy, cx, cy = [float(v) for v in K4[:2, :3].reshape(-1)[[0, 4, 2, 5]].tolist()]
 
@@ -887,7 +910,10 @@ class FastCascade(nn.Module):
             return np.array([[fx, 0.0, cx + shift, 0.0], [0.0, fy, cy + shift, 0.0], [0.0, 0.0, 1.0, 0.0],
                              [0.0, 0.0, 0.0, 1.0]])
 
-        want = anchors if anchors else [0]
+        # feature_frame "root": the probes turn with the root's (camera-premultiplied)
+        # rotation and start at their joint's position, so the plan needs the root too
+        rj = list(skel.joint_names).index("root")
+        want = sorted(set(anchors) | ({rj} if root_frame else set())) or [0]
         fk = fk_plan(skel, want, cam(0.5))
         fk_pad = fk_plan(skel, want, cam(1.5))
         check_fk_plan(skel, fk, want, root_transform=cam(0.5))
@@ -918,7 +944,8 @@ class FastCascade(nn.Module):
             A[ca, 3, k] = 1.0
             A[cb, 3, U + k] = 1.0
         nodes = [jn[a] for a in anchors] if anchors else [0]
-        probe_rows = torch.tensor([nd * 16 + r * 4 + c for r in range(3) for nd in nodes for c in range(4)])
+        probe_rows = torch.tensor([(jn[rj] if root_frame and c < 3 else nd) * 16 + r * 4 + c
+                                   for r in range(3) for nd in nodes for c in range(4)])
         linear = parts[0]["linear"]
         mode, clip = parts[0]["mode"]
         stage = FastStage(1 if linear else 0, fk, fk_pad, probe_rows, A.reshape(4 * na, 2 * U), self.height,
@@ -962,7 +989,7 @@ class FastCascade(nn.Module):
             pts, cnt = foreground_points(depth, self.intrinsics, self.init_stride, self.init_points)
             mode = mean_shift(pts, self.init_bandwidth, self.init_iters)
         else:
-            pts4, cnt = foreground_points_fast(depth, self.intrinsics, self.init_stride, self.init_points)
+            pts4, cnt = foreground_points_fast(depth, self.init_rays, self.init_stride, self.init_points)
             mode = mean_shift_cm(pts4, self.init_bandwidth, self.init_iters)
         return pose_from_mode(mode, cnt, self.a_pose, self.root_offset, self.default_root)
 

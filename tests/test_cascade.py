@@ -85,6 +85,8 @@ def test_config_validation_names_the_key():
         CascadeConfig(state_update="oof")
     with pytest.raises(ValueError, match="gn_iters"):
         CascadeConfig(gn_iters=0)
+    with pytest.raises(ValueError, match="feature_frame"):
+        CascadeConfig(feature_frame="limb")
 
 
 def test_stage_order_is_algorithm_2():

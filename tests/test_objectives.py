@@ -206,6 +206,21 @@ def test_root_aligned_frame(skel):
     assert Rj.shape == (1, 24, 3, 3) and torch.allclose(Rj[0, 5], F[0])
 
 
+def test_root_feature_frame(skel):
+    bones = skel.default_bones().double()
+    q = torch.zeros(2, 38, dtype=torch.float64)
+    q[:, 3:6] = torch.tensor([[0.2, 0.7, -0.1], [0.0, -1.2, 0.3]], dtype=torch.float64)
+    q[:, 20] = 0.9  # bend a limb: its joint frames turn, the root's do not
+    R, p = skel.frames(q, bones)
+    for name in ("euler", "pose_gradient"):
+        Rr, pr = make_objective(name, skel, feature_frame="root").frames(q, bones)
+        assert torch.equal(pr, p) and torch.equal(Rr, R[:, :1].expand_as(R))
+        Rj, _ = make_objective(name, skel).frames(q, bones)
+        assert torch.equal(Rj, R) and not torch.allclose(Rj, Rr)
+    with pytest.raises(ValueError, match="feature_frame"):
+        EulerResidual(skel, feature_frame="limb")
+
+
 def test_apply_moves_only_dims(skel):
     obj = make_objective("pose_gradient", skel)
     q = torch.zeros(2, 38)

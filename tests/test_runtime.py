@@ -13,7 +13,8 @@ from cascade_torch.features import sample_features
 from cascade_torch.init import foreground_points, mean_shift, mean_shift_cm
 from cascade_torch.learners.forest import fit_forest
 from cascade_torch.runtime import (FastCascade, RuntimeBuildError, block_tables, check_fk_plan, compose_affine,
-                                   fk_plan, forest_arrays, foreground_points_fast)
+                                   fk_plan, forest_arrays, foreground_points_fast,
+                                   grid_rays)
 from cascade_torch.skeleton import Skeleton
 
 TOL = 1e-5
@@ -191,7 +192,8 @@ def test_foreground_points_fast_is_bit_identical(frames):
     for batch, stride in ((frames, 2), (odd, 2), (odd, 3)):  # 3 does not divide the image height
         for sel in (slice(0, 1), slice(2, 3), slice(3, 4), slice(0, 6)):
             a, ca = foreground_points(batch[sel], intr, stride, 256)
-            b, cb = foreground_points_fast(batch[sel], intr, stride, 256)
+            rays = grid_rays(intr, batch.shape[1], batch.shape[2], stride)
+            b, cb = foreground_points_fast(batch[sel], rays, stride, 256)
             # coordinate-major homogeneous rows x, y, z, 1
             assert torch.equal(a, b[:, :3].transpose(1, 2)) and torch.equal(ca, cb)
             assert bool((b[:, 3] == 1).all())
@@ -227,3 +229,18 @@ def test_relative_feature_mode():
         j0 = m(d)[1]
         assert (j0 - s(d)[1]).abs().max() < TOL
         assert (j0[:1] - s(d[:1])[1]).abs().max() < TOL
+
+
+def test_runtime_root_feature_frame_equals_model(frames):
+    # feature_frame="root": probes turn with the root's rotation, start at their joint
+    m = synthetic_model(2, 3, 2, n_trees=4, max_depth=7, n_features=48, n_samples=600, seed=3, step_scale=0.3)
+    with torch.no_grad():
+        q_joint, _ = m(frames)
+        m.feature_frame = "root"
+        q0, j0 = m(frames)
+        assert (q0 - q_joint).abs().max() > 1e-3  # the frame changes the features
+        s = torch.jit.script(FastCascade.from_model(m))
+        for batch in (1, 6):
+            for a in range(0, frames.shape[0], batch):
+                q1, j1 = s(frames[a: a + batch])
+                assert (j0[a: a + batch] - j1).abs().max() < TOL and (q0[a: a + batch] - q1).abs().max() < TOL

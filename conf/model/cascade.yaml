@@ -14,6 +14,10 @@ cascade:
   n_features: 400
   # The limbs' probe-ball radius of Eq. 8, metres (paper: 100 mm); root and torso scale it up.
   probe_radius: 0.1
+  # How a probe's canonical offset reaches the camera frame (angle objectives): "joint"
+  # (the joint's world transform, Eq. 7) or "root" (the root's rotation at the joint's
+  # position, as joint_position's root-aligned frame).
+  feature_frame: joint
   unary_fraction: 0.5
   # "gauss_newton" (per-frame damped Gauss-Newton step: better conditioned, measured
   # best), "jacobi", or "none" (the raw gradient of Eq. 3, the paper verbatim).
