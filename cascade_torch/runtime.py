@@ -468,16 +468,23 @@ def foreground_points_fast(depth: Tensor, rays: Tensor, stride: int, n_points: i
         takes), count (B,) long; the points of `foreground_points`, bit for bit.
     """
     B = depth.shape[0]
-    # a compact copy of the grid: copying the strided view and comparing the copy is
-    # faster than comparing the strided view, and later reads are plain takes
+    # a compact copy of the grid: its runs of 8 pixels are contiguous, and later reads are
+    # plain takes
     g = depth[:, ::stride, ::stride].contiguous()
     G = g.shape[1] * g.shape[2]
-    # one comparison (NaN fails it); the other half of `is_foreground` then runs on the
-    # few candidates only
-    cand = torch.nonzero((g < 50.0).view(-1)).squeeze(1)  # flat (frame, row, col) grid index, sorted
-    keep = torch.take(g, cand) > 0
-    if not bool(keep.all()):
-        cand = cand[keep]
+    # nonzero costs per element scanned and a person covers a few per cent of the grid:
+    # find the runs of 8 grid pixels that hold a candidate (minimum < 50 m, or NaN, which
+    # `>=` fails; the tail past the last full run is always a candidate), then test only
+    # their pixels with `is_foreground`
+    flat = g.view(-1)
+    n = flat.shape[0]
+    n8 = n - n % 8
+    runs = torch.nonzero(torch.logical_not(flat[:n8].view(-1, 8).amin(1) >= 50.0)).squeeze(1)
+    cand = torch.add(torch.arange(8, dtype=torch.int64, device=depth.device), runs.unsqueeze(1), alpha=8).view(-1)
+    if n8 < n:
+        cand = torch.cat([cand, torch.arange(n8, n, dtype=torch.int64, device=depth.device)])
+    z = torch.take(flat, cand)
+    cand = cand[(z > 0) & (z < 50.0)]  # flat (frame, row, col) grid index, sorted
     N = cand.shape[0]
     # one binary search per frame boundary
     bounds = torch.searchsorted(cand, torch.arange(B + 1, dtype=torch.int64, device=depth.device) * G)

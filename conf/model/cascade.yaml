@@ -16,7 +16,9 @@ cascade:
   probe_radius: 0.1
   # How a probe's canonical offset reaches the camera frame (angle objectives): "joint"
   # (the joint's world transform, Eq. 7) or "root" (the root's rotation at the joint's
-  # position, as joint_position's root-aligned frame).
+  # position, as joint_position's root-aligned frame). Measured on +exp=mocap2v
+  # (pose_gradient, gn_prior=truth, gn_damping=0.1): root 5.47 cm against joint 4.90 cm
+  # validation error after 29 of 35 stages.
   feature_frame: joint
   unary_fraction: 0.5
   # "gauss_newton" (per-frame damped Gauss-Newton step: better conditioned, measured
