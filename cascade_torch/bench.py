@@ -14,8 +14,9 @@ sees a different frame. Each variant is warmed up, then timed for `seconds`:
 single-frame latency percentiles with `torch.set_num_threads(1)`, and throughput on
 batches of `batch_size` with `threads` threads, both as one call with `threads` intra-op
 threads and as `threads` concurrent single-threaded calls on parts of the batch
-(`fps_batched` is the better of the two; both are in the JSON). `profile=true` adds a per-stage
-table (initialisation, FK, features, forest, update) of the TorchScript runtime.
+(`fps_batched` is the better of the two; both are in the JSON). `profile=true` adds per-stage
+tables (initialisation, FK, features, forest, update) of the TorchScript runtime, for one
+frame and for one thread's part of a batch.
 
 The last stdout line is JSON: `fps_single_frame_1thread`, `fps_batched`,
 `batch_size`, `ms_per_frame_p50`, `ms_per_frame_p99`, `threads` of the main variant
@@ -226,15 +227,16 @@ def synthetic_model(root_stages: int = 5, torso_stages: int = 10, limb_stages: i
 
 
 # --------------------------------------------------------------------------- profile
-def profile_stages(module: torch.nn.Module, frames: Tensor, repeats: int = 30) -> List[Dict[str, Any]]:
-    """Time the parts of a scripted (not frozen) `FastCascade` at batch 1 on one thread.
+def profile_stages(module: torch.nn.Module, frames: Tensor, repeats: int = 30, batch: int = 1) -> List[Dict[str, Any]]:
+    """Time the parts of a scripted (not frozen) `FastCascade` on `batch` frames, one thread.
 
-    Returns rows `{"part", "stage", "ms"}`: init, per fused stage FK / features /
-    forest / update, final FK.
+    Returns rows `{"part", "stage", "ms"}` (per frame): init, per fused stage FK /
+    features / forest / update, final FK.
     """
     torch.set_num_threads(1)
     s = torch.jit.script(module.eval())
-    d = frames[:1].contiguous()
+    d = frames.repeat(-(-batch // frames.shape[0]), 1, 1)[:batch].contiguous()
+    padded = batch == 1
 
     def t(fn: Callable[[], Any]) -> float:
         for _ in range(3):
@@ -245,29 +247,33 @@ def profile_stages(module: torch.nn.Module, frames: Tensor, repeats: int = 30) -
             for _ in range(repeats):
                 fn()
             best = min(best, (time.perf_counter() - t0) / repeats)
-        return best * 1e3
+        return best * 1e3 / batch
 
     rows: List[Dict[str, Any]] = []
     with torch.no_grad():
         rows.append({"part": "init (mean shift)", "stage": "-", "ms": t(lambda: s.initial_pose(d))})
         q, _ = s.initial_pose(d)
-        zb = module.default_bones.unsqueeze(0)
-        dp = torch.constant_pad_nd(d, [1, 1, 1, 1], 100.0).view(1, -1)
-        rows.append({"part": "pad image", "stage": "-", "ms": t(lambda: torch.constant_pad_nd(d, [1, 1, 1, 1], 100.0))})
+        zb = module.default_bones.unsqueeze(0).expand(batch, -1)
+        if padded:
+            dp = torch.constant_pad_nd(d, [1, 1, 1, 1], 100.0).view(1, -1)
+            rows.append({"part": "pad image", "stage": "-",
+                         "ms": t(lambda: torch.constant_pad_nd(d, [1, 1, 1, 1], 100.0))})
+        else:
+            dp = d.reshape(batch, -1)
         groups = module.meta.get("stage_groups", [])
         for i, st in enumerate(s.stages):
             name = "+".join(groups[i]) if i < len(groups) else str(i)
-            T = st.frames(q, zb, True)
-            X = st.probe(T, dp, True)
-            rows.append({"part": "FK", "stage": f"{i} {name}", "ms": t(lambda: st.frames(q, zb, True))})
-            rows.append({"part": "features", "stage": f"{i} {name}", "ms": t(lambda: st.probe(T, dp, True))})
+            T = st.frames(q, zb, padded)
+            X = st.probe(T, dp, padded)
+            rows.append({"part": "FK", "stage": f"{i} {name}", "ms": t(lambda: st.frames(q, zb, padded))})
+            rows.append({"part": "features", "stage": f"{i} {name}", "ms": t(lambda: st.probe(T, dp, padded))})
             if module.stages[i].kind == 0:
                 ids = st.leaves(X)
                 rows.append({"part": "forest", "stage": f"{i} {name}", "ms": t(lambda: st.leaves(X))})
                 rows.append({"part": "update", "stage": f"{i} {name}", "ms": t(lambda: st.update(q, ids))})
                 q = st.update(q, ids)
             else:
-                q = st(q, zb, dp, True)
+                q = st(q, zb, dp, padded)
         rows.append({"part": "final FK", "stage": "-", "ms": t(lambda: s.joints(q))})
     return rows
 
@@ -364,8 +370,11 @@ def run(args: Dict[str, Any]) -> Dict[str, Any]:
             pkg = aoti_load_package(str(path))
             variants["compiled"] = measure("compiled", lambda x: pkg(x), frames, bs, th, sec, batched=False)
         if args["profile"] and hasattr(module, "stages") and hasattr(module, "initial_pose"):
-            rows = profile_stages(module, frames)
-            print(profile_table(rows))
+            print("one frame, one thread:")
+            print(profile_table(profile_stages(module, frames)))
+            per_thread = max(1, bs // th)
+            print(f"\n{per_thread} frames on one thread (one part of the batched run), ms per frame:")
+            print(profile_table(profile_stages(module, frames, repeats=3, batch=per_thread)))
     res = dict(variants[main])
     res.pop("variant", None)
     res.setdefault("fps_batched", None)

@@ -51,6 +51,8 @@ def test_profile_table(files):
     parts = {r["part"] for r in rows}
     assert {"init (mean shift)", "FK", "features", "forest", "update", "final FK"} <= parts
     assert "| forest |" in profile_table(rows)
+    rows = profile_stages(build_module(model), sample_frames(model.camera_dict, 2), repeats=1, batch=3)
+    assert "pad image" not in {r["part"] for r in rows} and all(r["ms"] > 0 for r in rows)
 
 
 def test_bench_argument_errors(capsys):
