@@ -165,19 +165,29 @@ def mean_shift_cm(pt4: Tensor, bandwidth: float = 0.15, iters: int = 10) -> Tens
     pc = pt4[:, :3]  # row-contiguous, as the products below want
     inv = -0.5 / (bandwidth * bandwidth)
     pp = (pc * pc).sum(1) * inv  # (B, M)
+    if pt4.shape[0] <= 8:
+        # few frames: operations, not elements, cost; the logit inv |p - m|^2 is one
+        # product of the row [m, 1, |m|^2] with the rows [-2 inv p, inv |p|^2, inv], and
+        # the weighted sums one product with the points (their last entry is the weight)
+        B, M = pt4.shape[0], pt4.shape[2]
+        P5 = torch.cat([pc * (-2.0 * inv), pp.unsqueeze(1), torch.full_like(pp, inv).unsqueeze(1)], 1)
+        ptT = pt4.transpose(1, 2).contiguous()  # (B, M, 4)
+        one = torch.ones(B, 1, 1, dtype=pt4.dtype, device=pt4.device)
+        m3 = torch.zeros(B, 1, 3, dtype=pt4.dtype, device=pt4.device)
+        for _ in range(iters):
+            mh = torch.cat([m3, one, (m3 * m3).sum(2, keepdim=True)], 2)
+            s3 = torch.bmm(torch.exp(torch.bmm(mh, P5)), ptT)  # (B, 1, 4)
+            w3 = s3[:, :, 3:]
+            m3 = torch.where(w3 > 0, s3[:, :, :3] / w3, m3)
+        return m0 + m3.squeeze(1)
     m = torch.zeros_like(m0)  # (B, 3), relative to m0
-    few = pt4.shape[0] <= 8
     for _ in range(iters):
-        # inv |p - m|^2 = inv |p|^2 - 2 inv m.p + inv |m|^2 (<= 0, so exp cannot overflow)
+        # inv |p - m|^2 = inv |p|^2 - 2 inv m.p + inv |m|^2 (<= 0, so exp cannot overflow);
+        # a batched matmul of B (1 x 3) rows costs more than these broadcasts
         ma = m * (-2.0 * inv)
         mm = (m * m).sum(1, keepdim=True) * inv
-        if few:
-            # few frames: one small matmul is fewer operations than three broadcasts
-            logit = torch.baddbmm((pp + mm).unsqueeze(1), ma.unsqueeze(1), pc).squeeze(1)
-        else:
-            # many frames: a batched matmul of B (1 x 3) rows costs more than broadcasts
-            logit = torch.addcmul(pp, pc[:, 0], ma[:, 0:1])
-            logit = logit.addcmul_(pc[:, 1], ma[:, 1:2]).addcmul_(pc[:, 2], ma[:, 2:3]).add_(mm)
+        logit = torch.addcmul(pp, pc[:, 0], ma[:, 0:1])
+        logit = logit.addcmul_(pc[:, 1], ma[:, 1:2]).addcmul_(pc[:, 2], ma[:, 2:3]).add_(mm)
         s = torch.matmul(pt4, torch.exp(logit).unsqueeze(2)).squeeze(2)  # (B, 4)
         w = s[:, 3:]
         m = torch.where(w > 0, s[:, :3] / w.clamp_min(1e-30), m)
