@@ -169,7 +169,7 @@ def mean_shift_cm(pt4: Tensor, bandwidth: float = 0.15, iters: int = 10) -> Tens
         # few frames: operations, not elements, cost; the logit inv |p - m|^2 is one
         # product of the row [m, 1, |m|^2] with the rows [-2 inv p, inv |p|^2, inv], and
         # the weighted sums one product with the points (their last entry is the weight)
-        B, M = pt4.shape[0], pt4.shape[2]
+        B = pt4.shape[0]
         P5 = torch.cat([pc * (-2.0 * inv), pp.unsqueeze(1), torch.full_like(pp, inv).unsqueeze(1)], 1)
         ptT = pt4.transpose(1, 2).contiguous()  # (B, M, 4)
         one = torch.ones(B, 1, 1, dtype=pt4.dtype, device=pt4.device)
