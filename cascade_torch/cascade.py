@@ -51,8 +51,8 @@ from .features import (FEATURE_MODES, CompactDepth, DepthSource, FeatureSpec, _i
                        features_from_image, probe_matrix, sample_features, source_len, source_select)
 from .init import (DEFAULT_ROOT, fit_root_offset, foreground_points, mean_shift, pose_from_mode, root_mode)
 from .metrics import group_errors_cm
-from .objectives import (FEATURE_FRAMES, GN_PRIORS, OBJECTIVES, PRECONDITIONERS, TARGETS, Objective, line_search, make_objective,
-                         root_frame_from_joints, step_loss)
+from .objectives import (FEATURE_FRAMES, GN_PRIORS, OBJECTIVES, PRECONDITIONERS, TARGETS, Objective, line_search,
+                         make_objective, root_frame_from_joints, step_loss)
 from .skeleton import Skeleton
 
 FORMAT = "cascade_torch.cascade"
