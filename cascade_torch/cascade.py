@@ -100,8 +100,14 @@ class CascadeConfig:
         init_bandwidth, init_iters, init_stride, init_points: mean-shift initialisation.
         init_depth_offset, init_height_offset: root offset from the mode when not learned.
         learn_root_offset: replace those by the training-set mean of `q*_root - mode`.
-        init_pose: "a_pose" (paper §4.3) or "mean" (the training set's mean joint
-            angles; root rotation 0, so still upright and facing the camera).
+        init_pose: "a_pose" (paper §4.3), "mean" (the training set's mean joint
+            angles; root rotation 0, so still upright and facing the camera) or
+            "perturbed" (a tracking cascade: every training and validation frame starts
+            at its true pose plus Gaussian noise of `init_noise`, as a previous frame's
+            estimate would; use it with `infer tracking=true`, its single-frame
+            figures mean nothing).
+        init_noise: standard deviations of "perturbed": root translation (metres per
+            axis), root rotation and joint angles (radians).
         target_weight: "none" or "joint_metric": fit the learner on targets whose
             columns are scaled by `sqrt(mean diag(J^T J))` of the stage's DOF (how far
             the joints move per unit of each DOF), so the forest's squared-error splits
@@ -146,11 +152,14 @@ class CascadeConfig:
     init_height_offset: float = 0.14
     learn_root_offset: bool = True
     init_pose: str = "mean"
+    init_noise: Tuple[float, float, float] = (0.05, 0.1, 0.15)
     target_weight: str = "joint_metric"
     state_update: str = "in_sample"
     seed: int = 0
 
     def __post_init__(self) -> None:
+        if not isinstance(self.init_noise, (str, bytes)) and hasattr(self.init_noise, "__iter__"):
+            self.init_noise = tuple(self.init_noise)  # a Hydra ListConfig or a JSON list
         self.validate()
 
     def validate(self) -> None:
@@ -167,8 +176,13 @@ class CascadeConfig:
             bad("target", f"one of {list(TARGETS)}")
         if self.gn_prior not in GN_PRIORS:
             bad("gn_prior", f"one of {list(GN_PRIORS)}")
-        if self.init_pose not in ("a_pose", "mean"):
-            bad("init_pose", "'a_pose' or 'mean'")
+        if self.init_pose not in ("a_pose", "mean", "perturbed"):
+            bad("init_pose", "'a_pose', 'mean' or 'perturbed'")
+        noise = self.init_noise
+        if isinstance(noise, (str, bytes)) or not hasattr(noise, "__len__") or len(noise) != 3 or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0
+                for v in noise):
+            bad("init_noise", "three finite numbers >= 0 (root metres, root radians, joint radians)")
         if self.feature_mode not in FEATURE_MODES:
             bad("feature_mode", f"one of {list(FEATURE_MODES)}")
         if self.feature_frame not in FEATURE_FRAMES:
@@ -710,13 +724,25 @@ class CascadeFitter:
                                            config=cfg.to_dict())
         droot = torch.tensor(DEFAULT_ROOT)
         q0, valid = pose_from_mode(mode, cnt, a_pose, offset, droot)
+        if cfg.init_pose == "perturbed":
+            q0, valid = self._perturbed(self.train.q_star, 0), torch.ones_like(valid)
         self._train = _Track(self.train, self.objective, q0, valid)
         self._val = None
         if self.val is not None and len(self.val):
             vm, vc = root_mode(self.val.depth, self.camera, **kw)
             vq0, vvalid = pose_from_mode(vm, vc, a_pose, offset, droot)
+            if cfg.init_pose == "perturbed":
+                vq0, vvalid = self._perturbed(self.val.q_star, 1), torch.ones_like(vvalid)
             self._val = _Track(self.val, self.objective, vq0, vvalid)
         self.init_seconds = time.perf_counter() - t0
+
+    def _perturbed(self, q_star: Tensor, stream: int) -> Tensor:
+        """q* plus seeded Gaussian noise of `init_noise` (root xyz, root rotation, joints)."""
+        g = torch.Generator().manual_seed(int(self.cfg.seed) * 1000 + 17 + stream)
+        sd = torch.full((q_star.shape[1],), float(self.cfg.init_noise[2]), dtype=torch.float64)
+        sd[0:3], sd[3:6] = float(self.cfg.init_noise[0]), float(self.cfg.init_noise[1])
+        noise = torch.randn(q_star.shape, generator=g, dtype=torch.float64) * sd
+        return (q_star.double() + noise).float()
 
     # ------------------------------------------------------------------ status
     @property

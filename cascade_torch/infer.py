@@ -16,7 +16,9 @@ joint), `overlays/NNNNNN.png` (skeleton over the colour-mapped depth) and, with
 `video=true`, `overlay.mp4`. A frame without a person gets a `"person": false`
 record. With `tracking=true` each frame starts from the previous frame's estimate
 instead of the mean-shift A-pose (re-initialised after a frame without a person
-or when the root jumps by more than `max_jump` metres).
+or when the root jumps by more than `max_jump` metres). `init_model=FILE` gives the
+frames without a previous pose (a track's first frame, restarts) to another model: a
+single-frame cascade, when `model` is a tracking cascade (`model.cascade.init_pose=perturbed`).
 
 `dataset=PATH [split=test protocol=clip]` instead evaluates on a dataset's
 held-out sequences, frame by frame in clip order, with and without tracking, and
@@ -52,6 +54,8 @@ class Estimator:
 
     Attributes:
         fn: `fn(depth (1, H, W), q_init or None) -> (q, joints)`.
+        start: optional estimator for frames without a starting pose (the first frame of a
+            track, restarts) when this one is a tracking cascade (`init_pose=perturbed`).
         camera: dict with width, height, fx, fy, cx, cy, near, far.
         joint_names, parents, dof_names: skeleton description.
     """
@@ -88,15 +92,24 @@ class Estimator:
         self.joint_names: List[str] = list(meta["joint_names"])
         self.dof_names: List[str] = list(meta.get("dof_names", []))
         self.parents: List[int] = list(meta.get("parents", []))
+        self.start: Optional["Estimator"] = None
 
     @property
     def shape(self) -> Tuple[int, int]:
         return int(self.camera["height"]), int(self.camera["width"])
 
+    def set_start(self, start: "Estimator") -> None:
+        """Use `start` where there is no previous pose; it must share this model's camera."""
+        keys = ("width", "height", "fx", "fy", "cx", "cy")
+        if any(float(start.camera[k]) != float(self.camera[k]) for k in keys):
+            raise InferError(f"init_model camera {[start.camera[k] for k in keys]} differs from the model's "
+                             f"{[self.camera[k] for k in keys]}")
+        self.start = start
+
     def __call__(self, depth: Tensor, q_init: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
         with torch.no_grad():
             if q_init is None:
-                return self.module(depth)
+                return self.start(depth) if self.start is not None else self.module(depth)
             return self.module(depth, None, q_init)
 
 
@@ -334,6 +347,7 @@ def evaluate_tracking(model: Estimator, dataset: Path, split: str = "test", prot
 
 SPEC = {
     "model": (Path, ...),
+    "init_model": (optional_str, None),
     "input": (optional_str, None),
     "out": (optional_str, None),
     "tracking": (as_bool, False),
@@ -362,6 +376,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         a = parse_overrides(argv, SPEC, "cascade_torch.infer")
         torch.set_num_threads(max(1, a["threads"]))
         model = Estimator(a["model"])
+        if a["init_model"] is not None:
+            model.set_start(Estimator(Path(a["init_model"])))
         if a["dataset"] is not None:
             every = sorted({0, 10, a["reinit_every"]})
             res = evaluate_tracking(model, Path(a["dataset"]), a["split"], a["protocol"], a["max_frames"],

@@ -318,3 +318,29 @@ def test_training_from_a_depth_dataset_matches_inference_on_decoded_frames(data,
     assert torch.allclose(J, fitter.joints("train"), atol=1e-5)
     sub = FrameSet.from_dataset(ds, max_frames=7)
     assert len(sub) == 7 and torch.equal(sub.q_star[-1], ds.q[n - 1])
+
+
+def test_perturbed_start_trains_a_tracking_cascade(data):
+    # init_pose="perturbed": every frame starts at q* plus seeded noise (what a previous
+    # frame's estimate looks like), and the stages learn to refine from there
+    train, val = data
+    cfg = _cfg(init_pose="perturbed", init_noise=(0.05, 0.1, 0.15), root_stages=1, torso_stages=1, limb_stages=1)
+    fitter = CascadeFitter(cfg, _learner(), train, val)
+    d = fitter._train.state - train.q_star
+    assert 0.03 < float(d[:, :3].std()) < 0.07 and 0.12 < float(d[:, 6:].std()) < 0.18
+    assert torch.equal(fitter._train.state, CascadeFitter(cfg, _learner(), train, val)._train.state)
+    start = fitter._errors(fitter._val)["mean_joint_error_cm"]
+    while not fitter.done:
+        fitter.fit_stage()
+    assert fitter._errors(fitter._val)["mean_joint_error_cm"] < start
+    # the exported runtime refines a given start pose the same way (tracking)
+    from cascade_torch.runtime import FastCascade
+
+    q0 = fitter._perturbed(val.q_star, 1)
+    with torch.no_grad():
+        _, J = FastCascade.from_model(fitter.model.eval())(val.depth, val.bones, q0)
+    gt = fitter.skeleton.joints(val.q_star, val.bones)
+    err = float((J - gt).norm(dim=-1).mean()) * 100
+    assert abs(err - fitter._errors(fitter._val)["mean_joint_error_cm"]) < 1e-3
+    with pytest.raises(ValueError, match="init_noise"):
+        _cfg(init_noise=(0.05, -0.1, 0.1))

@@ -6,11 +6,12 @@ import json
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from cascade_torch import BACKGROUND
 from cascade_torch.bench import synthetic_model
 from cascade_torch.export import export, sample_frames
-from cascade_torch.infer import main
+from cascade_torch.infer import Estimator, InferError, main
 
 
 @pytest.fixture(scope="module")
@@ -67,6 +68,29 @@ def test_tracking_mode(setup, tmp_path, capsys):
     recs = json.loads((out / "joints.json").read_text())["frames"]
     assert json.loads((out / "joints.json").read_text())["tracking"] is True
     assert all(np.isfinite(np.asarray(r["joints"])).all() for r in recs if r["person"])
+
+
+def test_init_model_starts_the_track(setup, tmp_path, capsys):
+    # a tracking cascade hands the frames without a previous pose to init_model
+    model, ts, inp, d = setup
+    other = synthetic_model(1, 1, 1, n_trees=2, max_depth=4, n_features=16, n_samples=200, seed=12)
+    ck2, ts2 = tmp_path / "start.safetensors", tmp_path / "start.ts"
+    other.save(ck2)
+    export(ck2, ts2, log=lambda s: None)
+    est = Estimator(ts)
+    est.set_start(Estimator(ts2))
+    x = torch.from_numpy(d[:1])
+    q_start, _ = Estimator(ts2)(x)
+    assert torch.equal(est(x)[0], q_start)  # no previous pose: the start model's estimate
+    assert not torch.equal(est(x, q_start)[0], Estimator(ts2)(x, q_start)[0])  # tracked: this model
+    out = tmp_path / "track2"
+    code, _, err = run([f"model={ts}", f"init_model={ts2}", f"input={inp}", f"out={out}", "tracking=true",
+                        "overlay=false"], capsys)
+    assert code == 0, err
+    bad = Estimator(ts2)
+    bad.camera = dict(bad.camera, width=256)
+    with pytest.raises(InferError, match="camera"):
+        est.set_start(bad)
 
 
 def test_truncated_png_is_a_clear_error(setup, tmp_path, capsys):

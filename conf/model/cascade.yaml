@@ -49,6 +49,11 @@ cascade:
   init_iters: 10
   init_stride: 2
   init_points: 1024
+  # "a_pose" (paper), "mean" (the training set's mean angles) or "perturbed": a tracking
+  # cascade trained from the true pose plus noise (init_noise: root metres, root radians,
+  # joint radians), for `infer tracking=true init_model=SINGLE_FRAME_MODEL`.
+  init_pose: mean
+  init_noise: [0.05, 0.1, 0.15]
   learn_root_offset: true
   seed: ${seed}
 
