@@ -298,7 +298,8 @@ def evaluate_tracking(model: Estimator, dataset: Path, split: str = "test", prot
                       progress: bool = True) -> Dict[str, Any]:
     """Mean joint error and speed with and without tracking on a dataset's held-out clips.
 
-    Frames are visited clip by clip in frame order, one at a time (as from a sensor).
+    Frames are visited sequence by sequence (a clip's view) in frame order, one at a time
+    (as from a sensor).
     Without tracking every frame starts from the mean-shift A-pose. With tracking a
     frame starts from the previous frame's estimate; the first frame of a clip, a frame
     after a root jump of more than `max_jump` metres and (for `reinit_every` = n > 0)
@@ -310,10 +311,13 @@ def evaluate_tracking(model: Estimator, dataset: Path, split: str = "test", prot
     from .data.dataset import DepthDataset
 
     ds = DepthDataset(dataset, split=split, protocol=protocol)
-    clips, frs = ds.clips.numpy(), ds.frames.numpy()
-    order = np.lexsort((frs, clips))[:max_frames]
+    # one sequence per (clip, view): every view of a clip has its own body and placement
+    clips, views, frs = ds.clips.numpy(), ds.views.numpy(), ds.frames.numpy()
+    order = np.lexsort((frs, views, clips))[:max_frames]
+    seq = clips.astype(np.int64) * (int(views.max()) + 1 if len(views) else 1) + views
     res: Dict[str, Any] = {"split": split, "protocol": protocol, "n_frames": int(order.shape[0]),
-                           "n_clips": int(np.unique(clips[order]).shape[0]), "max_jump_m": max_jump}
+                           "n_clips": int(np.unique(clips[order]).shape[0]),
+                           "n_sequences": int(np.unique(seq[order]).shape[0]), "max_jump_m": max_jump}
     modes = [("single_frame", -1)] + [(f"tracking_reinit_{n}" if n > 0 else "tracking", int(n)) for n in reinit_every]
     for name, every in modes:
         errs: List[float] = []
@@ -323,7 +327,7 @@ def evaluate_tracking(model: Estimator, dataset: Path, split: str = "test", prot
         for k in tqdm(range(0, order.shape[0], 64), desc=name, disable=not progress):
             b = ds.batch(order[k: k + 64])
             for i in range(b["depth"].shape[0]):
-                c = int(b["clip"][i])
+                c = int(seq[order[k + i]])
                 if c != prev_clip or every < 0 or (every > 0 and n_tracked >= every):
                     q_prev, prev_clip, n_tracked = None, c, 0
                 x = b["depth"][i: i + 1]

@@ -2,6 +2,8 @@
 
 import csv
 import json
+import math
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -120,3 +122,29 @@ def test_metres_where_millimetres_expected_and_wrong_size(setup, tmp_path, capsy
     np.save(bad / "half.npy", np.zeros((212, 256), np.uint16))
     code, _, err = run([f"model={ts}", f"input={bad / 'half.npy'}", f"out={tmp_path / 'o3'}"], capsys)
     assert code == 2 and "256x212" in err and "512x424" in err
+
+
+def test_tracking_evaluation_runs_one_sequence_per_view(setup, tmp_path, capsys):
+    # dataset=PATH: frames in clip order, one track per (clip, view): each view of a clip
+    # has its own body and placement
+    from hydra import compose, initialize_config_dir
+
+    from cascade_torch.data import build as B
+    from cascade_torch.data.dataset import DepthDataset
+
+    _, ts, _, _ = setup
+    conf = str(Path(__file__).resolve().parents[1] / "conf")
+    with initialize_config_dir(config_dir=conf, version_base="1.3"):
+        cfg = compose("build", overrides=["+data=procedural", "data.source.n_clips=2", "data.source.frames_per_clip=30",
+                                          "camera=kinect_v2", "data.max_frames=16", "data.batch_size=8",
+                                          "data.workers=0", "data.views_per_pose=2", f"data.output={tmp_path / 'ds'}"])
+    B.build(cfg)
+    ds = DepthDataset(tmp_path / "ds", split="all")
+    assert set(ds.views.tolist()) == {0, 1}
+    code, stdout, err = run([f"model={ts}", f"dataset={tmp_path / 'ds'}", "split=all", "max_frames=16"], capsys)
+    assert code == 0, err
+    r = json.loads(stdout.strip().splitlines()[-1])
+    n_seq = len({(c, v) for c, v in zip(ds.clips.tolist(), ds.views.tolist())})
+    assert r["n_frames"] == 16 and r["n_sequences"] == n_seq
+    for mode in ("single_frame", "tracking", "tracking_reinit_10"):
+        assert math.isfinite(r[mode]["mean_joint_error_cm"]) and r[mode]["fps"] > 0

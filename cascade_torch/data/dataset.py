@@ -533,6 +533,12 @@ class DepthDataset(torch.utils.data.Dataset):
         """(N,) int64 frame number within the clip (30 fps) of each frame of this split."""
         return torch.from_numpy(np.asarray(self._frame[self.indices]).astype(np.int64))
 
+    @property
+    def views(self) -> Tensor:
+        """(N,) int64 view number of each frame of this split (one rendering of a clip's poses:
+        its own body and placement, so one view of a clip is one continuous sequence)."""
+        return torch.from_numpy(np.asarray(self._view[self.indices]).astype(np.int64))
+
     def __len__(self) -> int:
         return int(self.indices.shape[0])
 
