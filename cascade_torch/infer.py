@@ -295,7 +295,7 @@ def run_inference(model: Estimator, inputs: Sequence[Path], out: Path, tracking:
 # --------------------------------------------------------------------------- tracking evaluation
 def evaluate_tracking(model: Estimator, dataset: Path, split: str = "test", protocol: str = "clip",
                       max_frames: int = 2000, max_jump: float = 0.5, reinit_every: Sequence[int] = (0, 10),
-                      progress: bool = True) -> Dict[str, Any]:
+                      progress: bool = True, resequence: bool = True) -> Dict[str, Any]:
     """Mean joint error and speed with and without tracking on a dataset's held-out clips.
 
     Frames are visited sequence by sequence (a clip's view) in frame order, one at a time
@@ -305,6 +305,12 @@ def evaluate_tracking(model: Estimator, dataset: Path, split: str = "test", prot
     after a root jump of more than `max_jump` metres and (for `reinit_every` = n > 0)
     every n-th frame start from the A-pose again. One tracking run per entry of
     `reinit_every`.
+
+    The dataset tools give every frame its own body and placement, so a clip's frames in
+    order are not a camera sequence. With `resequence` (the default) each sequence is
+    rendered again with the body, root position and heading of its first frame and the
+    joint angles (and root pitch and roll) of every frame: the person moves as in the
+    capture, in place.
     """
     from tqdm.auto import tqdm
 
@@ -318,6 +324,30 @@ def evaluate_tracking(model: Estimator, dataset: Path, split: str = "test", prot
     res: Dict[str, Any] = {"split": split, "protocol": protocol, "n_frames": int(order.shape[0]),
                            "n_clips": int(np.unique(clips[order]).shape[0]),
                            "n_sequences": int(np.unique(seq[order]).shape[0]), "max_jump_m": max_jump}
+    first = {}
+    for i in order:  # the first frame of every sequence, in visiting order
+        first.setdefault(int(seq[i]), int(i))
+
+    def batch(idx: np.ndarray) -> Dict[str, Tensor]:
+        b = ds.batch(idx)
+        if not resequence:
+            return b
+        from .render import render
+
+        f0 = ds.batch(np.asarray([first[int(seq[i])] for i in idx]))
+        q = b["q"].clone()
+        q[:, 0:3] = f0["q"][:, 0:3]
+        q[:, 4] = f0["q"][:, 4]  # heading (the DOF `place` sets); pitch and roll stay the frame's
+        bones = f0["bones"]
+        b["depth"], _ = render(q, bones, ds.camera)
+        b["q"], b["bones"] = q, bones
+        b["joints"] = ds_skeleton.joints(q.double(), bones.double()).float()
+        return b
+
+    from .skeleton import Skeleton
+
+    ds_skeleton = Skeleton.default()
+    res["resequenced"] = bool(resequence)
     modes = [("single_frame", -1)] + [(f"tracking_reinit_{n}" if n > 0 else "tracking", int(n)) for n in reinit_every]
     for name, every in modes:
         errs: List[float] = []
@@ -325,7 +355,7 @@ def evaluate_tracking(model: Estimator, dataset: Path, split: str = "test", prot
         q_prev: Optional[Tensor] = None
         prev_clip, n_tracked, n_reinit = -1, 0, 0
         for k in tqdm(range(0, order.shape[0], 64), desc=name, disable=not progress):
-            b = ds.batch(order[k: k + 64])
+            b = batch(order[k: k + 64])
             for i in range(b["depth"].shape[0]):
                 c = int(seq[order[k + i]])
                 if c != prev_clip or every < 0 or (every > 0 and n_tracked >= every):
@@ -370,6 +400,7 @@ SPEC = {
     "split": (str, "test"),
     "protocol": (str, "clip"),
     "max_frames": (int, 2000),
+    "resequence": (as_bool, True),
     "progress": (as_bool, True),
 }
 
@@ -385,7 +416,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if a["dataset"] is not None:
             every = sorted({0, 10, a["reinit_every"]})
             res = evaluate_tracking(model, Path(a["dataset"]), a["split"], a["protocol"], a["max_frames"],
-                                    max_jump=a["max_jump"], reinit_every=every, progress=a["progress"])
+                                    max_jump=a["max_jump"], reinit_every=every, progress=a["progress"],
+                                    resequence=a["resequence"])
         else:
             if a["input"] is None or a["out"] is None:
                 raise CliError("cascade_torch.infer: input=PATH and out=DIR are required (or dataset=PATH)")
