@@ -52,7 +52,7 @@ from .features import (FEATURE_MODES, CompactDepth, DepthSource, FeatureSpec, _i
 from .init import (DEFAULT_ROOT, fit_root_offset, foreground_points, mean_shift, pose_from_mode, root_mode)
 from .metrics import group_errors_cm
 from .objectives import (FEATURE_FRAMES, GN_PRIORS, OBJECTIVES, PRECONDITIONERS, TARGETS, Objective, line_search,
-                         make_objective, root_frame_from_joints, step_loss)
+                         make_objective, root_feature_frames, root_frame_from_joints, step_loss)
 from .skeleton import Skeleton
 
 FORMAT = "cascade_torch.cascade"
@@ -466,7 +466,7 @@ class CascadedPoseRegressor(nn.Module):
         for stage in self.stages:
             R, p = self.skeleton.frames(q, b)
             if self.feature_frame == "root":
-                R = R[:, self.j_root: self.j_root + 1].expand(-1, R.shape[1], -1, -1)
+                R = root_feature_frames(R, self.j_root)
             q = q.index_add(1, stage.dofs, stage(depth, R, p, self.intrinsics))
         q = torch.where(valid.view(B, 1), q, q0)
         return q, self.skeleton.joints(q, b), valid

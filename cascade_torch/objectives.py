@@ -248,6 +248,19 @@ def root_aligned_frame(joints: Tensor, skeleton: Skeleton) -> Tensor:
                                   n.index("upperback"))
 
 
+def root_feature_frames(R: Tensor, root: int) -> Tensor:
+    """`feature_frame="root"`: every joint's rotation replaced by the root's.
+
+    Args:
+        R: (B, J, 3, 3) joint world rotations. root: index of the root joint.
+
+    Returns:
+        (B, J, 3, 3) view. All joint frames are the identity at q = 0, so the canonical
+        probe offsets keep their meaning.
+    """
+    return R[:, root: root + 1].expand(-1, R.shape[1], -1, -1)
+
+
 def joints_moved_by(skeleton: Skeleton, dofs: List[int]) -> List[int]:
     """Joints whose position any of `dofs` changes (skeleton's ancestor mask)."""
     m = skeleton.ancestor[:, torch.tensor(dofs, dtype=torch.long)].sum(1) > 0
@@ -306,14 +319,11 @@ class Objective:
         return self.skeleton.joints(state, bones)
 
     def frames(self, state: Tensor, bones: Tensor) -> Tuple[Tensor, Tensor]:
-        """Joint frames (R (B, J, 3, 3), p (B, J, 3)) that index the features.
-
-        With `feature_frame="root"` every joint gets the root's rotation (all joint frames
-        are the identity at q = 0, so the canonical offsets keep their meaning)."""
+        """Joint frames (R (B, J, 3, 3), p (B, J, 3)) that index the features
+        (`root_feature_frames` for `feature_frame="root"`)."""
         R, p = self.skeleton.frames(state, bones)
         if self.feature_frame == "root":
-            r = self.skeleton.joint_names.index("root")
-            R = R[:, r: r + 1].expand(-1, R.shape[1], -1, -1)
+            R = root_feature_frames(R, self.skeleton.joint_names.index("root"))
         return R, p
 
     def dims(self, group: str) -> List[int]:

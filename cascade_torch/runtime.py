@@ -34,7 +34,7 @@ import torch
 from torch import Tensor, nn
 
 from . import BACKGROUND, __version__
-from .init import foreground_points, mean_shift, mean_shift_cm, pose_from_mode
+from .init import foreground_points, is_foreground, mean_shift, mean_shift_cm, pose_from_mode
 
 __all__ = ["FastCascade", "FastStage", "RuntimeBuildError", "forest_arrays", "block_tables", "fk_plan",
            "stage_schedule", "compose_affine", "grid_rays", "foreground_points_fast"]
@@ -483,8 +483,7 @@ def foreground_points_fast(depth: Tensor, rays: Tensor, stride: int, n_points: i
     cand = torch.add(torch.arange(8, dtype=torch.int64, device=depth.device), runs.unsqueeze(1), alpha=8).view(-1)
     if n8 < n:
         cand = torch.cat([cand, torch.arange(n8, n, dtype=torch.int64, device=depth.device)])
-    z = torch.take(flat, cand)
-    cand = cand[(z > 0) & (z < 50.0)]  # flat (frame, row, col) grid index, sorted
+    cand = cand[is_foreground(torch.take(flat, cand))]  # flat (frame, row, col) grid index, sorted
     N = cand.shape[0]
     # one binary search per frame boundary
     bounds = torch.searchsorted(cand, torch.arange(B + 1, dtype=torch.int64, device=depth.device) * G)
