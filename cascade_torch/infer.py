@@ -301,7 +301,7 @@ def evaluate_tracking(model: Estimator, dataset: Path, split: str = "test", prot
     Frames are visited sequence by sequence (a clip's view) in frame order, one at a time
     (as from a sensor).
     Without tracking every frame starts from the mean-shift A-pose. With tracking a
-    frame starts from the previous frame's estimate; the first frame of a clip, a frame
+    frame starts from the previous frame's estimate; the first frame of a sequence, a frame
     after a root jump of more than `max_jump` metres and (for `reinit_every` = n > 0)
     every n-th frame start from the A-pose again. One tracking run per entry of
     `reinit_every`.
@@ -324,29 +324,30 @@ def evaluate_tracking(model: Estimator, dataset: Path, split: str = "test", prot
     res: Dict[str, Any] = {"split": split, "protocol": protocol, "n_frames": int(order.shape[0]),
                            "n_clips": int(np.unique(clips[order]).shape[0]),
                            "n_sequences": int(np.unique(seq[order]).shape[0]), "max_jump_m": max_jump}
-    first = {}
-    for i in order:  # the first frame of every sequence, in visiting order
-        first.setdefault(int(seq[i]), int(i))
-
-    def batch(idx: np.ndarray) -> Dict[str, Tensor]:
-        b = ds.batch(idx)
-        if not resequence:
-            return b
+    if resequence:
+        # every frame takes its sequence's first body, root position and heading (the DOF
+        # `place` sets); pitch, roll and joint angles stay the frame's. Computed once; the
+        # depth is rendered per batch (holding every image would take ~0.9 MB a frame).
         from .render import render
+        from .skeleton import Skeleton
 
-        f0 = ds.batch(np.asarray([first[int(seq[i])] for i in idx]))
-        q = b["q"].clone()
-        q[:, 0:3] = f0["q"][:, 0:3]
-        q[:, 4] = f0["q"][:, 4]  # heading (the DOF `place` sets); pitch and roll stay the frame's
-        bones = f0["bones"]
-        b["depth"], _ = render(q, bones, ds.camera)
-        b["q"], b["bones"] = q, bones
-        b["joints"] = ds_skeleton.joints(q.double(), bones.double()).float()
-        return b
+        first: Dict[int, int] = {}
+        for i in order:
+            first.setdefault(int(seq[i]), int(i))
+        f0 = torch.as_tensor([first[int(seq[i])] for i in order])
+        qs = ds.q
+        q_all = qs[torch.as_tensor(order)]
+        q_all[:, 0:3], q_all[:, 4] = qs[f0, 0:3], qs[f0, 4]
+        bones_all = ds.bones[f0]
+        joints_all = Skeleton.default().joints(q_all.double(), bones_all.double()).float()
 
-    from .skeleton import Skeleton
+    def batch(k: int) -> Dict[str, Tensor]:
+        """Frames `order[k: k + 64]`."""
+        if not resequence:
+            return ds.batch(order[k: k + 64])
+        q, bones = q_all[k: k + 64], bones_all[k: k + 64]
+        return {"depth": render(q, bones, ds.camera)[0], "q": q, "bones": bones, "joints": joints_all[k: k + 64]}
 
-    ds_skeleton = Skeleton.default()
     res["resequenced"] = bool(resequence)
     modes = [("single_frame", -1)] + [(f"tracking_reinit_{n}" if n > 0 else "tracking", int(n)) for n in reinit_every]
     for name, every in modes:
@@ -355,7 +356,7 @@ def evaluate_tracking(model: Estimator, dataset: Path, split: str = "test", prot
         q_prev: Optional[Tensor] = None
         prev_clip, n_tracked, n_reinit = -1, 0, 0
         for k in tqdm(range(0, order.shape[0], 64), desc=name, disable=not progress):
-            b = batch(order[k: k + 64])
+            b = batch(k)
             for i in range(b["depth"].shape[0]):
                 c = int(seq[order[k + i]])
                 if c != prev_clip or every < 0 or (every > 0 and n_tracked >= every):
