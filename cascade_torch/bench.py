@@ -3,7 +3,7 @@
     python -m cascade_torch.bench model=FILE.ts            # an exported TorchScript file only
     python -m cascade_torch.bench model=FILE.pt2           # an AOTInductor package (batch 1)
     python -m cascade_torch.bench checkpoint=PATH [compiled=FILE.pt2|true] [profile=true]
-        [batch_size=256] [threads=2] [seconds=3] [frames=8]
+        [batch_size=512] [threads=2] [seconds=3] [frames=8]
 
 With a checkpoint it measures, in one run, the eager `CascadedPoseRegressor`, the
 TorchScript export (built in memory exactly as `export` does) and, if given, an
@@ -305,7 +305,7 @@ SPEC = {
     "model": (optional_str, None),
     "checkpoint": (optional_str, None),
     "compiled": (optional_str, None),
-    "batch_size": (int, 256),
+    "batch_size": (int, 512),
     "threads": (int, 2),
     "seconds": (float, 3.0),
     "frames": (int, 8),

@@ -467,37 +467,66 @@ def foreground_points_fast(depth: Tensor, rays: Tensor, stride: int, n_points: i
         points (B, 4, M) coordinate-major rows x, y, z, 1 (the layout `init.mean_shift_cm`
         takes), count (B,) long; the points of `foreground_points`, bit for bit.
     """
-    B = depth.shape[0]
-    # a compact copy of the grid: its runs of 8 pixels are contiguous, and later reads are
-    # plain takes
-    g = depth[:, ::stride, ::stride].contiguous()
-    G = g.shape[1] * g.shape[2]
+    B, H, W = depth.shape[0], depth.shape[1], depth.shape[2]
+    Hg, Wg = (H + stride - 1) // stride, (W + stride - 1) // stride
+    G = Hg * Wg
+    dev = depth.device
     # nonzero costs per element scanned and a person covers a few per cent of the grid:
-    # find the runs of 8 grid pixels that hold a candidate (minimum < 50 m, or NaN, which
-    # `>=` fails; the tail past the last full run is always a candidate), then test only
-    # their pixels with `is_foreground`
-    flat = g.view(-1)
-    n = flat.shape[0]
-    n8 = n - n % 8
-    runs = torch.nonzero(torch.logical_not(flat[:n8].view(-1, 8).amin(1) >= 50.0)).squeeze(1)
-    cand = torch.add(torch.arange(8, dtype=torch.int64, device=depth.device), runs.unsqueeze(1), alpha=8).view(-1)
-    if n8 < n:
-        cand = torch.cat([cand, torch.arange(n8, n, dtype=torch.int64, device=depth.device)])
-    cand = cand[is_foreground(torch.take(flat, cand))]  # flat (frame, row, col) grid index, sorted
+    # find the runs of the grid rows that hold a candidate (minimum < 50 m, or NaN, which
+    # `>=` fails), then test only their grid pixels with `is_foreground`
+    L = 0
+    if B * H * W >= 131072:
+        for run in (32, 16, 8):
+            if L == 0 and W % run == 0 and run % stride == 0:
+                L = run
+    if L > 0:
+        # runs of L image pixels of the grid rows, read in place: a compact copy of a large
+        # grid (a fresh output, written to memory) costs more than the rest of the
+        # initialisation (one 512 x 424 frame 557 -> 469 us, 128 frames of 256 x 212
+        # 104 -> 79 us per frame); the off-grid pixels of a run only add candidates. A
+        # small image stays in cache, and there the copy needs fewer operations.
+        nl = W // L
+        runs = torch.nonzero(torch.logical_not(depth[:, ::stride].unflatten(2, (nl, L)).amin(3) >= 50.0)
+                             .view(-1)).squeeze(1)  # flat (frame, row, run)
+        frame = torch.div(runs, Hg * nl, rounding_mode="floor")
+        rem = runs - frame * (Hg * nl)  # row * nl + run
+        row = torch.div(rem, nl, rounding_mode="floor")
+        k = L // stride
+        j = torch.arange(k, dtype=torch.int64, device=dev) * stride
+        pix = (frame * (H * W) + row * (stride * W) + (rem - row * nl) * L).unsqueeze(1) + j
+        vals = torch.take(depth, pix).view(-1)
+        cidx = ((frame * G + row * Wg + (rem - row * nl) * k).unsqueeze(1)
+                + torch.arange(k, dtype=torch.int64, device=dev)).view(-1)
+    else:
+        # a compact copy of the grid, scanned in runs of 8 grid pixels (the tail past the
+        # last full run is always a candidate)
+        flat = depth[:, ::stride, ::stride].contiguous().view(-1)
+        n = flat.shape[0]
+        n8 = n - n % 8
+        runs = torch.nonzero(torch.logical_not(flat[:n8].view(-1, 8).amin(1) >= 50.0)).squeeze(1)
+        cidx = torch.add(torch.arange(8, dtype=torch.int64, device=dev), runs.unsqueeze(1), alpha=8).view(-1)
+        if n8 < n:
+            cidx = torch.cat([cidx, torch.arange(n8, n, dtype=torch.int64, device=dev)])
+        vals = torch.take(flat, cidx)
+    keep = torch.nonzero(is_foreground(vals)).squeeze(1)
+    cand = cidx.index_select(0, keep)  # flat (frame, row, col) grid index, sorted
+    zc = vals.index_select(0, keep)  # and its depth
     N = cand.shape[0]
     # one binary search per frame boundary
-    bounds = torch.searchsorted(cand, torch.arange(B + 1, dtype=torch.int64, device=depth.device) * G)
+    bounds = torch.searchsorted(cand, torch.arange(B + 1, dtype=torch.int64, device=dev) * G)
     count = bounds[1:] - bounds[:-1]
-    ones = torch.ones(B, 1, n_points, dtype=depth.dtype, device=depth.device)
+    ones = torch.ones(B, 1, n_points, dtype=depth.dtype, device=dev)
     if N == 0:
-        return torch.cat([torch.zeros(B, 3, n_points, dtype=depth.dtype, device=depth.device), ones], 1), count
-    i = torch.arange(n_points, dtype=torch.int64, device=depth.device)
+        return torch.cat([torch.zeros(B, 3, n_points, dtype=depth.dtype, device=dev), ones], 1), count
+    i = torch.arange(n_points, dtype=torch.int64, device=dev)
     t = ((2 * i + 1).unsqueeze(0) * count.unsqueeze(1)) // (2 * n_points)
-    pos = cand.index_select(0, (bounds[:-1].unsqueeze(1) + t).clamp(max=N - 1).view(-1)).view(B, 1, n_points)
-    z = torch.where((count > 0).view(B, 1, 1), torch.take(g, pos), torch.zeros(1, dtype=depth.dtype))
+    sel = (bounds[:-1].unsqueeze(1) + t).clamp(max=N - 1).view(-1)
+    pos = cand.index_select(0, sel).view(B, 1, n_points)
+    z = torch.where((count > 0).view(B, 1, 1), zc.index_select(0, sel).view(B, 1, n_points),
+                    torch.zeros(1, dtype=depth.dtype))
     # grid pixel within its frame (a frame without foreground reads its neighbour's: z = 0
     # there); table lookups instead of integer division
-    local = (pos - (torch.arange(B, dtype=torch.int64, device=depth.device) * G).view(B, 1, 1)).clamp(0, G - 1)
+    local = (pos - (torch.arange(B, dtype=torch.int64, device=dev) * G).view(B, 1, 1)).clamp(0, G - 1)
     x = torch.take(rays[0], local) * z
     y = torch.take(rays[1], local) * z
     return torch.cat([x, y, z, ones], 1), count

@@ -189,7 +189,10 @@ def test_foreground_points_fast_is_bit_identical(frames):
     odd[1, 100:110, 200:260] = float("nan")
     odd[2] = -1.0  # nothing valid
     odd[3] = 100.0  # empty scene
-    for batch, stride in ((frames, 2), (odd, 2), (odd, 3)):  # 3 does not divide the image height
+    # stride 3 does not divide the image height (and takes the compact-copy path, as does
+    # the small crop); a width of 496 makes the runs 16 pixels long
+    for batch, stride in ((frames, 2), (odd, 2), (odd, 3), (odd[:, :, :496].contiguous(), 2),
+                          (odd[:, 150:250, 200:320].contiguous(), 2)):
         for sel in (slice(0, 1), slice(2, 3), slice(3, 4), slice(0, 6)):
             a, ca = foreground_points(batch[sel], intr, stride, 256)
             rays = grid_rays(intr, batch.shape[1], batch.shape[2], stride)
