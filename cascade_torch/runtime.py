@@ -491,12 +491,17 @@ def foreground_points_fast(depth: Tensor, rays: Tensor, stride: int, n_points: i
         frame = torch.div(runs, Hg * nl, rounding_mode="floor")
         rem = runs - frame * (Hg * nl)  # row * nl + run
         row = torch.div(rem, nl, rounding_mode="floor")
-        k = L // stride
-        j = torch.arange(k, dtype=torch.int64, device=dev) * stride
-        pix = (frame * (H * W) + row * (stride * W) + (rem - row * nl) * L).unsqueeze(1) + j
-        vals = torch.take(depth, pix).view(-1)
-        cidx = ((frame * G + row * Wg + (rem - row * nl) * k).unsqueeze(1)
-                + torch.arange(k, dtype=torch.int64, device=dev)).view(-1)
+        col = rem - row * nl
+        k = L // stride  # grid pixels per run, a power of two (L is, and stride divides it)
+        shift = 0
+        while (1 << shift) < k:
+            shift += 1
+        # the runs' pixels, copied whole (a row copy per run, not an index per pixel)
+        vals2 = depth.reshape(-1, L).index_select(0, (frame * H + row * stride) * nl + col)[:, ::stride]
+        keep2 = torch.nonzero(is_foreground(vals2).view(-1)).squeeze(1)  # flat (run, grid pixel)
+        zc = torch.take(vals2, keep2)
+        cand = (frame * G + row * Wg + col * k).index_select(0, torch.bitwise_right_shift(keep2, shift)) \
+            + torch.bitwise_and(keep2, k - 1)
     else:
         # a compact copy of the grid, scanned in runs of 8 grid pixels (the tail past the
         # last full run is always a candidate)
@@ -508,9 +513,10 @@ def foreground_points_fast(depth: Tensor, rays: Tensor, stride: int, n_points: i
         if n8 < n:
             cidx = torch.cat([cidx, torch.arange(n8, n, dtype=torch.int64, device=dev)])
         vals = torch.take(flat, cidx)
-    keep = torch.nonzero(is_foreground(vals)).squeeze(1)
-    cand = cidx.index_select(0, keep)  # flat (frame, row, col) grid index, sorted
-    zc = vals.index_select(0, keep)  # and its depth
+        keep = torch.nonzero(is_foreground(vals)).squeeze(1)
+        cand = cidx.index_select(0, keep)
+        zc = vals.index_select(0, keep)
+    # cand: flat (frame, row, col) grid index of the foreground, sorted; zc: its depth
     N = cand.shape[0]
     # one binary search per frame boundary
     bounds = torch.searchsorted(cand, torch.arange(B + 1, dtype=torch.int64, device=dev) * G)
