@@ -481,10 +481,11 @@ def foreground_points_fast(depth: Tensor, rays: Tensor, stride: int, n_points: i
                 L = run
     if L > 0:
         # runs of L image pixels of the grid rows, read in place: a compact copy of a large
-        # grid (a fresh output, written to memory) costs more than the rest of the
-        # initialisation (one 512 x 424 frame 557 -> 469 us, 128 frames of 256 x 212
-        # 104 -> 79 us per frame); the off-grid pixels of a run only add candidates. A
-        # small image stays in cache, and there the copy needs fewer operations.
+        # grid (a fresh output, written to memory) costs more than the rest of this
+        # function (this way: one 512 x 424 frame 292 -> 266 us, 128 of them 349 -> 224 us
+        # per frame, 128 frames of 256 x 212 90 -> 77 us per frame); the off-grid pixels
+        # of a run only add candidates. A small image stays in cache, and there the copy
+        # needs fewer operations.
         nl = W // L
         runs = torch.nonzero(torch.logical_not(depth[:, ::stride].unflatten(2, (nl, L)).amin(3) >= 50.0)
                              .view(-1)).squeeze(1)  # flat (frame, row, run)
@@ -497,11 +498,11 @@ def foreground_points_fast(depth: Tensor, rays: Tensor, stride: int, n_points: i
         while (1 << shift) < k:
             shift += 1
         # the runs' pixels, copied whole (a row copy per run, not an index per pixel)
-        vals2 = depth.reshape(-1, L).index_select(0, (frame * H + row * stride) * nl + col)[:, ::stride]
-        keep2 = torch.nonzero(is_foreground(vals2).view(-1)).squeeze(1)  # flat (run, grid pixel)
-        zc = torch.take(vals2, keep2)
-        cand = (frame * G + row * Wg + col * k).index_select(0, torch.bitwise_right_shift(keep2, shift)) \
-            + torch.bitwise_and(keep2, k - 1)
+        px = depth.reshape(-1, L).index_select(0, (frame * H + row * stride) * nl + col)[:, ::stride]
+        hit = torch.nonzero(is_foreground(px).view(-1)).squeeze(1)  # flat (run, grid pixel)
+        zc = torch.take(px, hit)
+        cand = (frame * G + row * Wg + col * k).index_select(0, torch.bitwise_right_shift(hit, shift)) \
+            + torch.bitwise_and(hit, k - 1)
     else:
         # a compact copy of the grid, scanned in runs of 8 grid pixels (the tail past the
         # last full run is always a candidate)
