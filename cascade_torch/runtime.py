@@ -12,7 +12,8 @@ whatever its size:
   transforms come out of ONE matmul (`[sin, cos, root translation, bones] @ M`), and
   world transforms by pointer doubling (log2 of the chain length batched matmuls);
 - only the features the trees actually test are computed, all probes of a stage by
-  one matmul with the camera folded into the joint transforms;
+  one matmul with the camera folded into the joint transforms (for large batches one
+  per limb of a fused stage, over that limb's joints only: smaller intermediates);
 - the trees of a stage are re-packed into blocks of L levels (heap-ordered, 2^L - 1
   tests, 2^L exits): for small batches all tests of the current block of every tree
   are evaluated at once and the exit is found by one matmul against the block's
@@ -42,6 +43,8 @@ __all__ = ["FastCascade", "FastStage", "RuntimeBuildError", "forest_arrays", "bl
 # Batches up to this size use the block-parallel forest evaluation; larger ones walk the
 # blocks level by level (fewer element operations per frame).
 DEFAULT_SMALL_BATCH = 8
+# Larger batches compute a stage's features in groups of at most this many (see FastStage).
+FEATURE_GROUP = 512
 
 
 class RuntimeBuildError(ValueError):
@@ -573,10 +576,12 @@ class FastStage(nn.Module):
     anc: List[Tensor]
     feature_mode: int
     feature_clip: float
+    group_rows: List[Tensor]
+    group_A: List[Tensor]
 
     def __init__(self, kind: int, fk: Dict[str, Any], fk_pad: Dict[str, Any], probe_rows: Tensor, A: Tensor,
                  height: int, width: int, small_batch: int = DEFAULT_SMALL_BATCH, feature_mode: int = 0,
-                 feature_clip: float = 0.5) -> None:
+                 feature_clip: float = 0.5, groups: Optional[Sequence[Tuple[int, int]]] = None) -> None:
         super().__init__()
         self.kind = int(kind)
         # 0: Eq. 6 depth difference d_a - d_b; 1: "relative", clamp(d_a - z_a) - clamp(d_b - z_b)
@@ -606,6 +611,23 @@ class FastStage(nn.Module):
         self.n_probes = P
         self.n_feat = P // 2
         self.register_buffer("A", A.float().contiguous())
+        # Large batches compute the features in groups (feature ranges `groups`, e.g. the
+        # limbs of a fused stage), each from only the anchors it uses: the projection's
+        # inner dimension and every intermediate shrink by the number of groups (the four
+        # limbs of a paper-sized fused stage: features 0.35-0.48 -> 0.19 ms per frame at
+        # 256 frames on one thread). One frame keeps the single pass (fewer operations).
+        self.group_rows: List[Tensor] = []
+        self.group_A: List[Tensor] = []
+        U = P // 2
+        if groups is not None and len(groups) > 1:
+            na = na4 // 4
+            for g0, g1 in groups:
+                cols = torch.cat([torch.arange(g0, g1), torch.arange(U + g0, U + g1)])
+                Ag = A.float()[:, cols]
+                used = [a for a in range(na) if bool((Ag[4 * a + 3] != 0).any())]
+                sel = torch.tensor([4 * a + c for a in used for c in range(4)], dtype=torch.long)
+                self.group_A.append(Ag[sel].contiguous())
+                self.group_rows.append(self.probe_rows.view(3, na4)[:, sel].reshape(-1).contiguous())
         self.register_buffer("uv_lo1", torch.zeros(2, 1))
         self.register_buffer("uv_hi1", torch.tensor([[width - 1.0], [height - 1.0]]))
         self.register_buffer("uv_hi_pad1", torch.tensor([[width + 1.0], [height + 1.0]]))
@@ -706,11 +728,22 @@ class FastStage(nn.Module):
             if self.feature_mode == 1:
                 d1 = (d1 - uvw1[2:3]).clamp(-self.feature_clip, self.feature_clip)
             return torch.mm(self.diff_row, d1.view(2, self.n_feat))
+        if len(self.group_A) > 0 and B > self.small_batch:
+            parts: List[Tensor] = []
+            for rows, Ag in zip(self.group_rows, self.group_A):
+                parts.append(self._probe_batch(T, depth_flat, rows, Ag))
+            return torch.cat(parts, 1)
+        return self._probe_batch(T, depth_flat, self.probe_rows, self.A)
+
+    def _probe_batch(self, T: Tensor, depth_flat: Tensor, rows: Tensor, A: Tensor) -> Tensor:
+        """`probe` for batches: the features of the probe columns of A (a probes, then b)."""
+        B = T.shape[3]
         # (3 B, P) = M^T A: rows (coordinate, frame), so every frame's probes are contiguous and
         # read its own image consecutively
-        na4 = self.A.shape[0]
-        Mt = T.view(self.n_nodes * 12, B).index_select(0, self.probe_rows).view(3, na4, B).transpose(1, 2)
-        uvw = torch.mm(Mt.reshape(3 * B, na4), self.A).view(3, B, self.n_probes)
+        na4 = A.shape[0]
+        P = A.shape[1]
+        Mt = T.view(self.n_nodes * 12, B).index_select(0, rows).view(3, na4, B).transpose(1, 2)
+        uvw = torch.mm(Mt.reshape(3 * B, na4), A).view(3, B, P)
         w = uvw[2]
         # behind the camera w is clamped, so |u| is huge and the probe lands off the image
         uv = torch.floor_(uvw[0:2] / w.clamp_min(1e-6))
@@ -722,7 +755,7 @@ class FastStage(nn.Module):
         d = torch.where(inside, depth_flat.gather(1, torch.add(uc, vc, alpha=self.width).long()), self.background)
         if self.feature_mode == 1:
             d = (d - w).clamp(-self.feature_clip, self.feature_clip)
-        return d[:, : self.n_feat] - d[:, self.n_feat:]
+        return d[:, : P // 2] - d[:, P // 2:]
 
     def features(self, q: Tensor, zb: Tensor, depth: Tensor) -> Tensor:
         """(B, U) depth differences of the stage's used features under pose q; depth (B, H, W)."""
@@ -990,8 +1023,14 @@ class FastCascade(nn.Module):
                                    for r in range(3) for nd in nodes for c in range(4)])
         linear = parts[0]["linear"]
         mode, clip = parts[0]["mode"]
+        # feature groups for large batches: each part, in pieces of at most FEATURE_GROUP
+        groups = []
+        for p, fb in zip(parts, feat_base):
+            n = int(p["used"].numel())
+            k = max(1, -(-n // FEATURE_GROUP))
+            groups += [(fb + n * i // k, fb + n * (i + 1) // k) for i in range(k) if n * (i + 1) // k > n * i // k]
         stage = FastStage(1 if linear else 0, fk, fk_pad, probe_rows, A.reshape(4 * na, 2 * U), self.height,
-                          self.width, small_batch, mode, clip)
+                          self.width, small_batch, mode, clip, groups)
         if linear:
             st = parts[0]["stage"]
             stage.set_linear(st.regressor.weight, st.regressor.bias, st.dofs, st.beta)

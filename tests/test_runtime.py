@@ -59,12 +59,27 @@ def test_scripted_runtime_equals_model_all_paths(model, frames, scripted, batch)
 
 
 def test_level_walk_path_equals_model(model, frames):
-    fc = FastCascade.from_model(model, small_batch=1)  # batches > 1 walk the blocks level by level
+    # batches > 1 walk the blocks level by level, and compute the fused limb stages'
+    # features limb by limb
+    fc = FastCascade.from_model(model, small_batch=1)
+    assert [len(st.group_A) for st in fc.stages][-2:] == [4, 4]
     s = torch.jit.script(fc)
     with torch.no_grad():
         q0, j0 = model(frames)
         q1, j1 = s(frames)
-    assert (j0 - j1).abs().max() < TOL
+    assert (j0 - j1).abs().max() < TOL and (q0 - q1).abs().max() < TOL
+
+
+def test_feature_groups_equal_one_pass(model, frames):
+    fc = FastCascade.from_model(model, small_batch=1)
+    st = fc.stages[-1]
+    with torch.no_grad():
+        q0, _ = fc.initial_pose(frames)
+        zb = fc.default_bones.expand(frames.shape[0], -1)
+        grouped = st.features(q0, zb, frames)
+        one = st._probe_batch(st.frames(q0, zb, False), frames.reshape(frames.shape[0], -1), st.probe_rows, st.A)
+    assert grouped.shape == one.shape == (frames.shape[0], st.n_feat)
+    assert (grouped - one).abs().max() < 1e-6
 
 
 def test_limb_stages_are_fused(model):
