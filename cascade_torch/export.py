@@ -208,29 +208,36 @@ def script_module(module: nn.Module, freeze: bool = True) -> torch.jit.ScriptMod
 
 
 def parity(eager: nn.Module, scripted: Callable[..., Tuple[Tensor, Tensor]], frames: Tensor,
-           batch_sizes: Sequence[int] = (1, 0)) -> Dict[str, Any]:
+           batch_sizes: Sequence[int] = (1, 0), large_batch: int = 0) -> Dict[str, Any]:
     """Max |q| and |joints| differences between two estimators on `frames`.
 
     Args:
         batch_sizes: evaluate the scripted module one frame at a time (1) and on the
             whole batch (0), since it switches forest code paths by batch size.
+        large_batch: if > 0, also on the frames repeated to at least this many (the
+            runtime's large-batch paths).
     """
+    n = frames.shape[0]
+    reps = -(-large_batch // n) if large_batch > 0 else 0
     with torch.no_grad():
         q0, j0 = eager(frames)
         dq, dj = 0.0, 0.0
-        per_frame = torch.zeros(frames.shape[0], dtype=torch.float64)
-        for bs in batch_sizes:
+        per_frame = torch.zeros(n, dtype=torch.float64)
+        for bs in list(batch_sizes) + ([-1] if reps else []):
             if bs == 1:
-                outs = [scripted(frames[i: i + 1]) for i in range(frames.shape[0])]
+                outs = [scripted(frames[i: i + 1]) for i in range(n)]
                 q1 = torch.cat([o[0] for o in outs])
                 j1 = torch.cat([o[1] for o in outs])
+            elif bs < 0:
+                q1, j1 = scripted(frames.repeat(reps, 1, 1))
+                q1 = q1.view(reps, n, -1)
             else:
                 q1, j1 = scripted(frames)
             dq = max(dq, float((q0 - q1).abs().max()))
-            e = (j0 - j1).abs().flatten(1).max(1).values.double()
+            e = (j0.reshape(1, n, -1) - j1.reshape(-1, n, j0[0].numel())).abs().amax((0, 2)).double()
             per_frame = torch.maximum(per_frame, e)
             dj = max(dj, float(e.max()))
-    return {"max_abs_q": dq, "max_abs_joints_m": dj, "n_frames": int(frames.shape[0]),
+    return {"max_abs_q": dq, "max_abs_joints_m": dj, "n_frames": int(n), "large_batch": int(reps * n),
             "per_frame_joints_m": per_frame.tolist()}
 
 
@@ -281,8 +288,9 @@ def export(checkpoint: Path, out: Path, fmt: str = "torchscript", check: bool = 
     frames = sample_frames(model.camera_dict)
     result: Dict[str, Any] = {}
     if check:
-        result = parity(model, scripted, frames)
-        log(f"parity vs eager on {result['n_frames']} frames (batch 1 and {result['n_frames']}): "
+        result = parity(model, scripted, frames, large_batch=small_batch + 1)
+        log(f"parity vs eager on {result['n_frames']} frames (batches of 1, {result['n_frames']} and "
+            f"{result['large_batch']}): "
             f"max |dq| {result['max_abs_q']:.3g}, max |d joints| {result['max_abs_joints_m']:.3g} m")
         if not result["max_abs_joints_m"] <= tol:
             raise ExportError(f"scripted model differs from the eager model by {result['max_abs_joints_m']:.3g} m "

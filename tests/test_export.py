@@ -71,6 +71,7 @@ def test_metadata_and_atomic_write(exported):
     meta = read_metadata(out)
     assert meta["camera"]["width"] == 512 and meta["joint_names"] == model.skeleton.joint_names
     assert meta["parity"]["max_abs_joints_m"] < TOL
+    assert meta["parity"]["large_batch"] > 8  # the level walk and per-limb feature passes were checked too
     assert meta["checkpoint"]["name"] == ck.name and len(meta["checkpoint"]["sha256"]) == 64
     with zipfile.ZipFile(out) as z:
         assert any(n.endswith("extra/" + CONFIG_FILE) for n in z.namelist())
