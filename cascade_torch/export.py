@@ -311,24 +311,17 @@ def export_aoti(module: nn.Module, out: Path, frames: Tensor, meta: Optional[Dic
                 log: Callable[[str], None] = print) -> Path:
     """AOTInductor package of `module` for one frame at a time (input (1, H, W), no bones / q_init).
 
-    torch.export traces one code path with static shapes (the batch-1 path of
-    FastCascade); the graph is compiled to C++ with the system compiler, so there is
-    no interpreter overhead per operation. `meta` (if given) is written beside the
-    package as `<out>.json`.
+    torch.export traces one code path (the batch-1 path of FastCascade; the foreground
+    point counts are data-dependent sizes); the graph is compiled to C++ with the system
+    compiler, so there is no interpreter overhead per operation. `meta` (if given) is
+    written beside the package as `<out>.json`.
     """
     from torch._inductor import aoti_compile_and_package
 
     t0 = time.perf_counter()
     ex = frames[:1].contiguous()
-    static = getattr(module, "static_init", None)
-    if static is not None:
-        module.static_init = True  # the nonzero-based point selection has data-dependent shapes
-    try:
-        with torch.no_grad():
-            ep = torch.export.export(module.eval(), (ex,), strict=False)
-    finally:
-        if static is not None:
-            module.static_init = static
+    with torch.no_grad():
+        ep = torch.export.export(module.eval(), (ex,), strict=False)
     tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp.pt2")
     try:
         aoti_compile_and_package(ep, package_path=str(tmp))

@@ -35,7 +35,7 @@ import torch
 from torch import Tensor, nn
 
 from . import BACKGROUND, __version__
-from .init import foreground_points, is_foreground, mean_shift, mean_shift_cm, pose_from_mode
+from .init import is_foreground, mean_shift_cm, pose_from_mode
 
 __all__ = ["FastCascade", "FastStage", "RuntimeBuildError", "forest_arrays", "block_tables", "fk_plan",
            "stage_schedule", "compose_affine", "grid_rays", "foreground_points_fast"]
@@ -502,8 +502,9 @@ def foreground_points_fast(depth: Tensor, rays: Tensor, stride: int, n_points: i
             shift += 1
         # the runs' pixels, copied whole (a row copy per run, not an index per pixel)
         px = depth.reshape(-1, L).index_select(0, (frame * H + row * stride) * nl + col)[:, ::stride]
-        hit = torch.nonzero(is_foreground(px).view(-1)).squeeze(1)  # flat (run, grid pixel)
-        zc = torch.take(px, hit)
+        px = px.contiguous().view(-1)  # (run, grid pixel), flat
+        hit = torch.nonzero(is_foreground(px)).squeeze(1)
+        zc = px.index_select(0, hit)
         cand = (frame * G + row * Wg + col * k).index_select(0, torch.bitwise_right_shift(hit, shift)) \
             + torch.bitwise_and(hit, k - 1)
     else:
@@ -521,13 +522,15 @@ def foreground_points_fast(depth: Tensor, rays: Tensor, stride: int, n_points: i
         cand = cidx.index_select(0, keep)
         zc = vals.index_select(0, keep)
     # cand: flat (frame, row, col) grid index of the foreground, sorted; zc: its depth
+    # a sentinel past the last frame keeps the list non-empty without a branch on its
+    # (data-dependent) length, so that torch.export can trace this function
+    cand = torch.cat([cand, torch.full((1,), B * G, dtype=torch.int64, device=dev)])
+    zc = torch.cat([zc, torch.zeros(1, dtype=depth.dtype, device=dev)])
     N = cand.shape[0]
     # one binary search per frame boundary
     bounds = torch.searchsorted(cand, torch.arange(B + 1, dtype=torch.int64, device=dev) * G)
     count = bounds[1:] - bounds[:-1]
     ones = torch.ones(B, 1, n_points, dtype=depth.dtype, device=dev)
-    if N == 0:
-        return torch.cat([torch.zeros(B, 3, n_points, dtype=depth.dtype, device=dev), ones], 1), count
     i = torch.arange(n_points, dtype=torch.int64, device=dev)
     t = ((2 * i + 1).unsqueeze(0) * count.unsqueeze(1)) // (2 * n_points)
     sel = (bounds[:-1].unsqueeze(1) + t).clamp(max=N - 1).view(-1)
@@ -854,7 +857,6 @@ class FastCascade(nn.Module):
     joint_names: List[str]
     bone_names: List[str]
     background: float
-    static_init: bool
     fk_anc: List[Tensor]
     __jit_ignored_attributes__ = ["meta"]
 
@@ -874,7 +876,6 @@ class FastCascade(nn.Module):
         self.fk_steps = 0
         self.fk_anc = []
         self.background = float(BACKGROUND)
-        self.static_init = False
         self.dof_names = []
         self.joint_names = []
         self.bone_names = []
@@ -1065,13 +1066,8 @@ class FastCascade(nn.Module):
     @torch.jit.export
     def initial_pose(self, depth: Tensor) -> Tuple[Tensor, Tensor]:
         """Mean-shift A-pose q0 (B, 38) and valid (B,) bool (False: no foreground)."""
-        if self.static_init:
-            # shape-static twin (same points) for tracers that cannot follow nonzero (torch.export)
-            pts, cnt = foreground_points(depth, self.intrinsics, self.init_stride, self.init_points)
-            mode = mean_shift(pts, self.init_bandwidth, self.init_iters)
-        else:
-            pts4, cnt = foreground_points_fast(depth, self.init_rays, self.init_stride, self.init_points)
-            mode = mean_shift_cm(pts4, self.init_bandwidth, self.init_iters)
+        pts4, cnt = foreground_points_fast(depth, self.init_rays, self.init_stride, self.init_points)
+        mode = mean_shift_cm(pts4, self.init_bandwidth, self.init_iters)
         return pose_from_mode(mode, cnt, self.a_pose, self.root_offset, self.default_root)
 
     @torch.jit.export
