@@ -43,8 +43,6 @@ __all__ = ["FastCascade", "FastStage", "RuntimeBuildError", "forest_arrays", "bl
 # Batches up to this size use the block-parallel forest evaluation; larger ones walk the
 # blocks level by level (fewer element operations per frame).
 DEFAULT_SMALL_BATCH = 8
-# Larger batches compute a stage's features in groups of at most this many (see FastStage).
-FEATURE_GROUP = 512
 
 
 class RuntimeBuildError(ValueError):
@@ -616,8 +614,8 @@ class FastStage(nn.Module):
         self.register_buffer("A", A.float().contiguous())
         # Large batches compute the features in groups (feature ranges `groups`, e.g. the
         # limbs of a fused stage), each from only the anchors it uses: the projection's
-        # inner dimension and every intermediate shrink by the number of groups (the four
-        # limbs of a paper-sized fused stage: features 0.35-0.48 -> 0.19 ms per frame at
+        # inner dimension and every intermediate shrink by the number of groups (the five
+        # four-limb steps of a paper-sized model: features 0.35-0.48 -> 0.19 ms per frame at
         # 256 frames on one thread). One frame keeps the single pass (fewer operations).
         self.group_rows: List[Tensor] = []
         self.group_A: List[Tensor] = []
@@ -1024,12 +1022,10 @@ class FastCascade(nn.Module):
                                    for r in range(3) for nd in nodes for c in range(4)])
         linear = parts[0]["linear"]
         mode, clip = parts[0]["mode"]
-        # feature groups for large batches: each part, in pieces of at most FEATURE_GROUP
-        groups = []
-        for p, fb in zip(parts, feat_base):
-            n = int(p["used"].numel())
-            k = max(1, -(-n // FEATURE_GROUP))
-            groups += [(fb + n * i // k, fb + n * (i + 1) // k) for i in range(k) if n * (i + 1) // k > n * i // k]
+        # feature groups for large batches: the parts (their joints are disjoint; splitting a
+        # part's features further was slower: 2,359 -> 2,666 us per frame for 1,600-feature
+        # stages at 256 frames)
+        groups = [(fb, fb + int(p["used"].numel())) for p, fb in zip(parts, feat_base)]
         stage = FastStage(1 if linear else 0, fk, fk_pad, probe_rows, A.reshape(4 * na, 2 * U), self.height,
                           self.width, small_batch, mode, clip, groups)
         if linear:
