@@ -354,13 +354,13 @@ def evaluate_tracking(model: Estimator, dataset: Path, split: str = "test", prot
         errs: List[float] = []
         t_total = 0.0
         q_prev: Optional[Tensor] = None
-        prev_clip, n_tracked, n_reinit = -1, 0, 0
+        prev_seq, n_tracked, n_reinit = -1, 0, 0
         for k in tqdm(range(0, order.shape[0], 64), desc=name, disable=not progress):
             b = batch(k)
             for i in range(b["depth"].shape[0]):
                 c = int(seq[order[k + i]])
-                if c != prev_clip or every < 0 or (every > 0 and n_tracked >= every):
-                    q_prev, prev_clip, n_tracked = None, c, 0
+                if c != prev_seq or every < 0 or (every > 0 and n_tracked >= every):
+                    q_prev, prev_seq, n_tracked = None, c, 0
                 x = b["depth"][i: i + 1]
                 t0 = time.perf_counter()
                 q, J = model(x, q_prev)

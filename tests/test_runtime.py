@@ -262,3 +262,6 @@ def test_runtime_root_feature_frame_equals_model(frames):
             for a in range(0, frames.shape[0], batch):
                 q1, j1 = s(frames[a: a + batch])
                 assert (j0[a: a + batch] - j1).abs().max() < TOL and (q0[a: a + batch] - q1).abs().max() < TOL
+        # the large-batch path (level walk, per-limb feature passes) with root frames
+        q1, j1 = torch.jit.script(FastCascade.from_model(m, small_batch=1))(frames)
+        assert (j0 - j1).abs().max() < TOL and (q0 - q1).abs().max() < TOL
