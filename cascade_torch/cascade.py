@@ -50,7 +50,7 @@ from . import __version__
 from .features import (FEATURE_MODES, CompactDepth, DepthSource, FeatureSpec, _intrinsics, compute_features,
                        features_from_image, probe_matrix, sample_features, source_len, source_select)
 from .init import (DEFAULT_ROOT, fit_root_offset, foreground_points, mean_shift, pose_from_mode, root_mode)
-from .metrics import group_errors_cm
+from .metrics import exact_mean, group_errors_cm
 from .objectives import (FEATURE_FRAMES, GN_PRIORS, OBJECTIVES, PRECONDITIONERS, TARGETS, Objective, line_search,
                          make_objective, root_feature_frames, root_frame_from_joints, step_loss)
 from .skeleton import Skeleton
@@ -240,6 +240,28 @@ class CascadeConfig:
         return cls(**d)
 
 
+def canonical_(module: nn.Module) -> nn.Module:
+    """Give every buffer and parameter of `module` (and its children) the dense row-major
+    layout that a checkpoint restores, in place.
+
+    BLAS kernels pick their path by the strides of their operands (a weight returned
+    column-major by `torch.linalg.solve` takes another `addmm` path than its row-major
+    copy from a file), so a model whose tensors keep whatever layout fitting left them
+    in can predict other bits than the same model loaded from disk.
+
+    Returns:
+        `module`.
+    """
+    for m in module.modules():
+        for name, t in list(m._buffers.items()):
+            if t is not None and not t.is_contiguous():
+                m._buffers[name] = t.contiguous()
+        for p in m._parameters.values():
+            if p is not None and not p.is_contiguous():
+                p.data = p.data.contiguous()
+    return module
+
+
 def derived_seed(seed: int, stage: int, purpose: str) -> int:
     """A 31-bit seed for one stage and purpose, stable across runs and platforms."""
     h = hashlib.sha256(f"cascade:{seed}:{stage}:{purpose}".encode()).digest()
@@ -252,8 +274,8 @@ class LinearStageRegressor(nn.Module):
 
     def __init__(self, weight: Tensor, bias: Tensor) -> None:
         super().__init__()
-        self.register_buffer("weight", weight.float())
-        self.register_buffer("bias", bias.float())
+        self.register_buffer("weight", weight.float().contiguous())
+        self.register_buffer("bias", bias.float().contiguous())
 
     def forward(self, x: Tensor) -> Tensor:
         return torch.addmm(self.bias, x.clamp(-10.0, 10.0), self.weight)
@@ -302,6 +324,16 @@ def _regressor_record(reg: nn.Module) -> Tuple[str, Dict[str, Any], Dict[str, Te
     return kind, meta, tensors
 
 
+def _as_restored(reg: nn.Module) -> nn.Module:
+    """The regressor as a checkpoint restores it (same tensors, same layout), so that the
+    model in memory, its checkpoint and its file predict the same bits; a regressor of a
+    kind checkpoints do not know is only given the canonical layout."""
+    kind, meta, tensors = _regressor_record(reg)
+    if kind in ("LinearStageRegressor", "FlatForest"):
+        return _build_regressor(kind, meta, tensors)
+    return canonical_(reg)
+
+
 def _build_regressor(kind: str, meta: Dict[str, Any], tensors: Dict[str, Tensor]) -> nn.Module:
     """Rebuild a regressor of a known kind from its tensors (no code from the file runs)."""
     if kind == "LinearStageRegressor":
@@ -345,6 +377,7 @@ class Stage(nn.Module):
         self.register_buffer("A", A, persistent=False)
         self.register_buffer("beta", torch.tensor(float(beta), dtype=torch.float32))
         self.regressor = regressor
+        canonical_(self)
 
     @torch.jit.unused
     def spec(self) -> FeatureSpec:
@@ -431,6 +464,7 @@ class CascadedPoseRegressor(nn.Module):
         self.register_buffer("root_offset", off.clone())
         self.register_buffer("default_root", torch.tensor(DEFAULT_ROOT))
         self.stages = nn.ModuleList()
+        canonical_(self)
 
     # ------------------------------------------------------------ inference
     def initial(self, depth: Tensor) -> Tuple[Tensor, Tensor]:
@@ -449,8 +483,9 @@ class CascadedPoseRegressor(nn.Module):
         (those frames return the initial pose unchanged)."""
         if depth.dim() != 3 or depth.shape[1] != self.height or depth.shape[2] != self.width:
             raise ValueError(f"depth must have shape (B, {self.height}, {self.width}), got {depth.shape}")
-        depth = depth.to(torch.float32)
-        b = self.default_bones if bones is None else bones.to(torch.float32)
+        # row-major, so that a view of a batch predicts the same bits as its copy
+        depth = depth.to(torch.float32).contiguous()
+        b = self.default_bones if bones is None else bones.to(torch.float32).contiguous()
         q0, valid = self.initial(depth)
         B = depth.shape[0]
         if self.objective == "joint_position":
@@ -768,11 +803,11 @@ class CascadeFitter:
     def _errors(self, tr: _Track) -> Dict[str, Any]:
         J = self.objective.joints(tr.state, tr.frames.bones)
         err = (J.double() - tr.gt.double()).norm(dim=-1)
-        return {"mean_joint_error_cm": float(err.mean() * 100.0),
+        return {"mean_joint_error_cm": exact_mean(err) * 100.0,
                 "group_error_cm": group_errors_cm(J, tr.gt, self.skeleton)}
 
     def _loss(self, tr: _Track) -> float:
-        return float(self.objective.loss(tr.state, tr.gt, tr.frames.bones).double().mean())
+        return exact_mean(self.objective.loss(tr.state, tr.gt, tr.frames.bones))
 
     def _target_weight(self, tr: _Track, dims: Tensor, n: int = 4096) -> Optional[Tensor]:
         """(D,) float32 column weights of `target_weight="joint_metric"`, or None."""
@@ -836,7 +871,7 @@ class CascadeFitter:
             reg.scale_outputs_(1.0 / weight)
             if oob is not None:
                 oob = oob / weight
-        reg.eval()
+        reg = _as_restored(reg).eval()
         times["fit"] = time.perf_counter() - t
         t = time.perf_counter()
         if oob is not None and rows is None:

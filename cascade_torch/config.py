@@ -351,9 +351,9 @@ def validate_evaluate_config(cfg: DictConfig) -> Any:
     if ck is None or OmegaConf.is_missing(cfg, "checkpoint"):
         raise ConfigError("checkpoint", "expected checkpoint=PATH (a model file or a last.ckpt)")
     check_seed(cfg)
-    _choice(cfg, "split", SPLITS)
+    _choice(cfg, "split", SPLITS + ("all",))
     _choice(cfg, "protocol", PROTOCOLS, nullable=True)
-    _int(cfg, "batch_size", 1)
+    _int(cfg, "batch_size", 1, nullable=True)
     _int(cfg, "n_images", 0)
     _int(cfg, "threads", 1, nullable=True)
     _thresholds(cfg)

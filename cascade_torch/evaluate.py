@@ -29,6 +29,8 @@ log = logging.getLogger("cascade_torch.evaluate")
 
 CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
 _SECTIONS = ("data", "camera", "body")
+# frames per forward pass when neither `batch_size` nor the run's `model.eval_batch_size` says
+DEFAULT_BATCH_SIZE = 256
 
 
 def find_run_config(checkpoint: Path) -> Tuple[Optional[DictConfig], Optional[str]]:
@@ -66,19 +68,28 @@ def _task_overrides() -> List[str]:
         return []
 
 
-def resolve_data_config(cfg: DictConfig, run_cfg: Optional[DictConfig], overrides: List[str]) -> DictConfig:
+def resolve_data_config(cfg: DictConfig, run_cfg: Optional[DictConfig], overrides: List[str],
+                        model_camera: Optional[Dict[str, Any]] = None) -> DictConfig:
     """data / camera / body / seed / dataset cache for the evaluation.
 
     A section comes from the run's config unless the command line picked a group
     option for it (`data=NAME`); command-line `data.KEY=...` overrides are then
-    applied on top (their values as Hydra parsed them into `cfg`).
+    applied on top (their values as Hydra parsed them into `cfg`). Without a run
+    config the camera is the one the model was trained for (`model_camera`, the
+    checkpoint's own record), so a model copied out of its run folder still gets
+    frames of its size.
     """
     keys = [o.lstrip("+~").split("=", 1)[0] for o in overrides]
     out = OmegaConf.create({})
     for sec in _SECTIONS:
         picked_group = sec in keys  # "data=NAME"
+        base: Any = None
         if run_cfg is not None and sec in run_cfg and not picked_group:
-            node = OmegaConf.create(OmegaConf.to_container(run_cfg[sec], resolve=False))
+            base = OmegaConf.to_container(run_cfg[sec], resolve=False)
+        elif sec == "camera" and model_camera and not picked_group:
+            base = {"_target_": "cascade_torch.camera.Camera", **model_camera}
+        if base is not None:
+            node = OmegaConf.create(base)
             for k in keys:
                 if k.startswith(sec + "."):
                     OmegaConf.update(node, k[len(sec) + 1:], OmegaConf.select(cfg, k), force_add=True)
@@ -111,18 +122,18 @@ def evaluate(cfg: DictConfig, overrides: Optional[List[str]] = None) -> Dict[str
 
     from .config import ConfigError, check_data, validate_evaluate_config
     from .module import DepthDataModule, evaluate_model, overlay_grid, thresholds_from
-    from .train import per_joint_table
+    from .train import per_joint_table, torch_threads
     from .trainer import atomic_write_bytes
 
     t0 = time.perf_counter()
     model = validate_evaluate_config(cfg)  # loads the model; refuses another skeleton, naming `checkpoint`
     ck = Path(str(cfg.checkpoint))
     run_cfg, source = find_run_config(ck)
-    d = resolve_data_config(cfg, run_cfg, _task_overrides() if overrides is None else list(overrides))
+    mcam = dict(getattr(model, "camera_dict", {}))
+    d = resolve_data_config(cfg, run_cfg, _task_overrides() if overrides is None else list(overrides), mcam)
     check_data(d)
     protocol = cfg.protocol or OmegaConf.select(d, "data.protocol") or "clip"
     cam = OmegaConf.to_container(d.camera, resolve=True) if d.camera is not None else {}
-    mcam = getattr(model, "camera_dict", {})
     for k in ("width", "height"):
         if k in cam and k in mcam and int(cam[k]) != int(mcam[k]):
             raise ConfigError(f"camera.{k}", f"the model was trained on {int(mcam['width'])}x{int(mcam['height'])} "
@@ -134,13 +145,17 @@ def evaluate(cfg: DictConfig, overrides: Optional[List[str]] = None) -> Dict[str
     ds = dm.dataset(str(cfg.split))
     if ds is None:
         raise ConfigError("split", f"the {cfg.split!r} split of {dm.path} ({protocol} protocol) is empty")
-    if cfg.get("threads"):
-        torch.set_num_threads(int(cfg.threads))
     thresholds = thresholds_from(OmegaConf.to_container(cfg.accuracy_thresholds_cm))
+    # the batches of the run's own evaluation, so that its test metrics come out to the bit
+    batch_size = cfg.batch_size
+    if batch_size is None:
+        batch_size = OmegaConf.select(run_cfg, "model.eval_batch_size", default=None) if run_cfg is not None \
+            else None
+    batch_size = int(batch_size or DEFAULT_BATCH_SIZE)
     # a local no-grad scope: evaluate() is also called in-process (tests), so leave the
-    # caller's grad mode as it was
-    with torch.no_grad():
-        m = evaluate_model(model, ds, batch_size=int(cfg.batch_size), thresholds_cm=thresholds)
+    # caller's grad mode and thread count as they were
+    with torch.no_grad(), torch_threads(cfg.get("threads")):
+        m = evaluate_model(model, ds, batch_size=batch_size, thresholds_cm=thresholds)
 
     out_dir = Path(str(cfg.out_dir)) if cfg.get("out_dir") else Path(str(cfg.paths.output_dir))
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -153,7 +168,7 @@ def evaluate(cfg: DictConfig, overrides: Optional[List[str]] = None) -> Dict[str
         img_dir = out_dir / "images"
         img_dir.mkdir(exist_ok=True)
         n = int(cfg.n_images)
-        with torch.no_grad():
+        with torch.no_grad(), torch_threads(cfg.get("threads")):
             grid = overlay_grid(model, ds, n, cols=4)
         if grid is not None:
             f = img_dir / f"{cfg.split}_overlays.png"
@@ -165,6 +180,7 @@ def evaluate(cfg: DictConfig, overrides: Optional[List[str]] = None) -> Dict[str
     result.update({
         "split": str(cfg.split), "protocol": protocol, "group_error_cm": m["group_error_cm"],
         "median_frame_error_cm": m["median_frame_error_cm"], "ms_per_frame": m["ms_per_frame"],
+        "batch_size": batch_size,
         "checkpoint": str(ck), "dataset": str(dm.path), "data_config": source or "conf/evaluate.yaml",
         "per_joint_table": str(out_dir / "per_joint_rmse.txt"), "images": images,
         "seconds": time.perf_counter() - t0,
@@ -180,6 +196,7 @@ def main() -> None:
     import hydra
 
     from .config import ConfigError
+    from .metrics import summary_text
 
     @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="evaluate")
     def _run(cfg: DictConfig) -> None:
@@ -190,6 +207,8 @@ def main() -> None:
             print(f"error: bad config value: {e}", file=sys.stderr)
             sys.exit(2)
         sys.stderr.flush()
+        print(summary_text(result, f"{result['split']} split ({result['protocol']} protocol)"))
+        print(f"per joint:    {result['per_joint_table']}")
         print(json.dumps(result), flush=True)
 
     _run()

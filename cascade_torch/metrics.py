@@ -4,9 +4,12 @@
 per-joint position error, per-joint RMSE (Fig. 8), the fraction of frames whose
 mean per-joint error is under 4 cm and 6 cm (Fig. 5) and the bone-length error
 (zero by construction for the kinematic model, not for joint-position regression).
-`accuracy_curve` gives Fig. 5-style curves. Everything is computed in float64.
+`accuracy_curve` gives Fig. 5-style curves. Everything is computed in float64, and
+every mean over frames is a correctly rounded sum (`exact_mean`), so a figure does
+not depend on the thread count or on how the frames were batched.
 """
 
+import math
 from typing import Dict, Optional, Sequence, Union
 
 import torch
@@ -16,6 +19,34 @@ from .skeleton import Skeleton
 
 METRIC_KEYS = ("mean_joint_error_cm", "per_joint_rmse_cm", "frac_under_4cm", "frac_under_6cm",
                "bone_length_error_cm", "n_frames")
+
+
+def exact_sum(t: Tensor) -> float:
+    """Correctly rounded sum of all elements (`math.fsum`).
+
+    A torch reduction to one number splits its input over the threads and so
+    rounds differently with another thread count; a correctly rounded sum has
+    one answer whatever the order.
+    """
+    return math.fsum(t.detach().double().reshape(-1).tolist())
+
+
+def exact_mean(t: Tensor) -> float:
+    """`exact_sum(t) / t.numel()`; NaN for an empty tensor."""
+    n = t.numel()
+    return exact_sum(t) / n if n else float("nan")
+
+
+def summary_text(m: Dict[str, object], what: str = "") -> str:
+    """One line a person reads: mean error, fractions under 4 / 6 cm, bone-length error, frames."""
+    def num(k: str) -> float:
+        v = m.get(k)
+        return float(v) if isinstance(v, (int, float)) else float("nan")
+
+    head = f"{what}: " if what else ""
+    return (f"{head}mean joint error {num('mean_joint_error_cm'):.2f} cm, under 4 cm {num('frac_under_4cm'):.2f}, "
+            f"under 6 cm {num('frac_under_6cm'):.2f}, bone length error {num('bone_length_error_cm'):.1e} cm, "
+            f"{m.get('n_frames')} frames")
 
 
 def _check_joints(name: str, t: Tensor, n_joints: int) -> None:
@@ -73,7 +104,7 @@ def pose_metrics(
     diff = pred_joints.double() - gt_joints.double()
     err = diff.norm(dim=-1)  # (N, J)
     frame_err = err.mean(-1)
-    rmse = (err.pow(2).mean(0)).sqrt() * 100.0
+    rmse = torch.tensor([exact_mean(err[:, j].pow(2)) for j in range(J)], dtype=torch.float64).sqrt() * 100.0
     bone_src = pred_joints
     if pred_q is not None:
         if bones is None:
@@ -83,11 +114,11 @@ def pose_metrics(
             bone_src = fk
     bl_err = (bone_lengths(bone_src, skeleton.parents) - bone_lengths(gt_joints, skeleton.parents)).abs()
     return {
-        "mean_joint_error_cm": float(err.mean() * 100.0),
+        "mean_joint_error_cm": exact_mean(err) * 100.0,
         "per_joint_rmse_cm": {n: float(v) for n, v in zip(skeleton.joint_names, rmse.tolist())},
-        "frac_under_4cm": float((frame_err < 0.04).double().mean()),
-        "frac_under_6cm": float((frame_err < 0.06).double().mean()),
-        "bone_length_error_cm": float(bl_err.mean() * 100.0),
+        "frac_under_4cm": exact_mean(frame_err < 0.04),
+        "frac_under_6cm": exact_mean(frame_err < 0.06),
+        "bone_length_error_cm": exact_mean(bl_err) * 100.0,
         "n_frames": N,
     }
 
@@ -122,5 +153,5 @@ def group_errors_cm(pred_joints: Tensor, gt_joints: Tensor, skeleton: Skeleton) 
     for g, js in skeleton.group_joints.items():
         sel = set(js) | {c for c, p in enumerate(parents) if p in js}
         idx = torch.tensor(sorted(sel), dtype=torch.long)
-        out[g] = float(err[:, idx].mean() * 100.0)
+        out[g] = exact_mean(err[:, idx]) * 100.0
     return out

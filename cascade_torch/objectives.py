@@ -29,6 +29,7 @@ from typing import Callable, Dict, List, Optional, Tuple
 import torch
 from torch import Tensor
 
+from .metrics import exact_sum
 from .skeleton import Skeleton
 
 OBJECTIVES: Tuple[str, ...] = ("pose_gradient", "joint_position", "euler")
@@ -530,7 +531,7 @@ def step_loss(objective: Objective, state: Tensor, dims: Tensor, direction: Tens
         for s in range(0, B, chunk):
             b = bones if bones.dim() == 1 else bones[s: s + chunk]
             st = objective.apply(state[s: s + chunk], dims, beta * direction[s: s + chunk])
-            total += float(objective.loss(st, gt_joints[s: s + chunk], b).double().sum())
+            total += exact_sum(objective.loss(st, gt_joints[s: s + chunk], b))
         return total
 
     return f

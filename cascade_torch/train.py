@@ -17,6 +17,7 @@ continues after the last completed stage and ends with the same model bytes.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -24,7 +25,7 @@ import random
 import sys
 import time
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional
+from typing import Any, Dict, Iterator, List, Mapping, Optional
 
 from omegaconf import DictConfig, OmegaConf
 
@@ -45,6 +46,21 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
+
+
+@contextlib.contextmanager
+def torch_threads(n: Optional[int]) -> Iterator[None]:
+    """Run the block with `n` torch intra-op threads (None: leave them), then restore the
+    caller's count: `train` and `evaluate` also run inside other processes (tests, sweeps)."""
+    import torch
+
+    old = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
 
 
 def _flat(d: Any, prefix: str = "") -> Dict[str, Any]:
@@ -116,12 +132,11 @@ def per_joint_table(metrics: Mapping[str, Any], title: str = "") -> str:
 
 
 def train(cfg: DictConfig) -> Dict[str, Any]:
-    """Run one training job from a composed config; returns what goes into metrics.json."""
-    from hydra.utils import instantiate
+    """Run one training job from a composed config; returns what goes into metrics.json.
 
+    Runs with `cfg.threads` torch threads and gives the caller its own count back.
+    """
     from .config import validate_train_config
-    from .module import CascadeModule, DepthDataModule, thresholds_from
-    from .trainer import TensorBoardLogger, Trainer
 
     t_start = time.perf_counter()
     out_dir = Path(str(cfg.paths.output_dir))
@@ -141,10 +156,16 @@ def train(cfg: DictConfig) -> Dict[str, Any]:
             raise ConfigError(diff[0], f"differs from the config of the checkpoint {ckpt_path} "
                                        f"(all differing keys: {diff}); resume with the same settings")
     seed_everything(int(cfg.seed))
-    if cfg.get("threads"):
-        import torch
+    with torch_threads(cfg.get("threads")):
+        return _fit_and_test(cfg, ckpt_path, out_dir, t_start)
 
-        torch.set_num_threads(int(cfg.threads))
+
+def _fit_and_test(cfg: DictConfig, ckpt_path: Optional[Path], out_dir: Path, t_start: float) -> Dict[str, Any]:
+    """The body of `train` once the config is checked: data, fit, validate, test, files."""
+    from hydra.utils import instantiate
+
+    from .module import CascadeModule, DepthDataModule, thresholds_from
+    from .trainer import Trainer
 
     thresholds = thresholds_from(OmegaConf.to_container(cfg.accuracy_thresholds_cm))
     datamodule = DepthDataModule.from_config(cfg)

@@ -19,13 +19,16 @@ task_name: evaluate
 # A model file (model.safetensors) or a trainer checkpoint (checkpoints/last.ckpt).
 checkpoint: ???
 seed: 0
-# Which split to evaluate: test (default), val or train.
+# Which split to evaluate: test (default), val, train, or all (every frame of the dataset).
 split: test
 # clip or random_frame; null: the run's data.protocol (clip if none).
 protocol: null
-batch_size: 256
-# torch threads (null: torch's default).
-threads: null
+# Frames per forward pass; null: the run's model.eval_batch_size (256 without a run config),
+# so that the run's own test figures come out again to the bit.
+batch_size: null
+# torch threads, as train's `threads` (null: torch's default, one per core). One is much
+# faster on a busy shared machine (OpenMP threads spin-wait for each other).
+threads: 1
 # Also write overlay pictures (depth with predicted and true skeletons) of n_images frames.
 save_images: false
 n_images: 16

@@ -54,6 +54,8 @@ def test_the_mocap_experiments_compose_and_validate(tmp_path):
     assert cfg.data.max_frames == 200000 and cfg.model.cascade.probe_radius == pytest.approx(0.1)
 
 
+@pytest.mark.skipif(default_data_dir() is None,
+                    reason="shared mocap data not found: set CASCADE_MOCAP_DIR or provide <repo>/../shared/data")
 def test_the_two_view_experiment_uses_bootstrapped_extra_trees(tmp_path):
     cfg = _compose_exp(tmp_path, "mocap2v")
     assert validate_train_config(cfg) is None

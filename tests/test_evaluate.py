@@ -53,13 +53,15 @@ def test_evaluate_reproduces_the_runs_test_metrics_and_writes_the_table(run, tmp
         cfg = _compose("evaluate", root, tmp_path / ck.suffix[1:], f"checkpoint={ck}")
         r = evaluate(cfg)
         assert KEYS <= set(r)
-        assert r["mean_joint_error_cm"] == pytest.approx(result["test"]["mean_joint_error_cm"], rel=1e-9)
+        # the same bits: the run's own batches, threads and an order-free mean
+        assert r["mean_joint_error_cm"] == result["test"]["mean_joint_error_cm"]
+        assert r["per_joint_rmse_cm"] == result["test"]["per_joint_rmse_cm"]
         assert r["n_frames"] == result["test"]["n_frames"] and r["data_config"].endswith("run_config.yaml")
         assert (tmp_path / ck.suffix[1:] / "per_joint_rmse.txt").read_text().startswith(str(ck))
     cfg = _compose("evaluate", root, tmp_path / "val", f"checkpoint={out / 'model.safetensors'}", "split=val",
                    "save_images=true", "n_images=3")
     r = evaluate(cfg)
-    assert r["mean_joint_error_cm"] == pytest.approx(result["val"]["mean_joint_error_cm"], rel=1e-9)
+    assert r["mean_joint_error_cm"] == result["val"]["mean_joint_error_cm"]
     assert len(r["images"]) == 1 and Path(r["images"][0]).stat().st_size > 1000
     full = json.loads((tmp_path / "val" / "evaluation.json").read_text())
     assert len(full["accuracy_curve"]["fraction"]) == len(full["accuracy_curve"]["thresholds_cm"])
@@ -89,5 +91,35 @@ def test_cli_prints_the_json_line_last(run, tmp_path):
     line = p.stdout.strip().splitlines()[-1]
     r = json.loads(line)
     assert KEYS <= set(r) and len(r["per_joint_rmse_cm"]) == 24
-    assert r["mean_joint_error_cm"] == pytest.approx(result["test"]["mean_joint_error_cm"], rel=1e-9)
+    assert r["mean_joint_error_cm"] == result["test"]["mean_joint_error_cm"]
     assert (tmp_path / "ev" / "per_joint_rmse.txt").is_file()
+    # a person's summary comes before the JSON line
+    assert f"mean joint error {r['mean_joint_error_cm']:.2f} cm" in p.stdout.splitlines()[-3]
+    assert f"{r['n_frames']} frames" in p.stdout.splitlines()[-3]
+
+
+def test_a_model_copied_out_of_its_run_folder_keeps_its_camera(run, tmp_path):
+    """No run config beside it: the model's own camera renders the frames (the default
+    Kinect v2 camera would not fit its 64 x 53 input)."""
+    import shutil
+
+    from cascade_torch.evaluate import evaluate
+
+    root, out, _ = run
+    alone = tmp_path / "elsewhere" / "model.safetensors"
+    alone.parent.mkdir()
+    shutil.copy(out / "model.safetensors", alone)
+    over = ["data.max_frames=20", "data.source.n_clips=2", "data.source.frames_per_clip=20", "split=all"]
+    cfg = _compose("evaluate", root, tmp_path / "ev", f"checkpoint={alone}", *over)
+    r = evaluate(cfg, overrides=over)
+    assert r["data_config"] == "conf/evaluate.yaml" and r["n_frames"] > 0
+
+
+def test_split_all_scores_every_frame(run, tmp_path):
+    from cascade_torch.evaluate import evaluate
+
+    root, out, result = run
+    cfg = _compose("evaluate", root, tmp_path, f"checkpoint={out / 'model.safetensors'}", "split=all")
+    r = evaluate(cfg, overrides=["split=all"])
+    frames = result["dataset"]["frames"]
+    assert r["split"] == "all" and r["n_frames"] == sum(frames.values()) and r["n_frames"] > result["test"]["n_frames"]

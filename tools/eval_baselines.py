@@ -12,10 +12,12 @@
    each of `tpose_test` new bodies: mean absolute length / radius errors (cm),
    beside the joint distances alone, the height prior alone and the default bones.
 
-The last stdout line is one JSON object. Settings are `key=value` arguments:
+Progress bars go to stderr (`progress=false` turns them off); a short summary for a
+person, then one JSON object as the last line, go to stdout. Settings are `key=value`
+arguments:
 
     PYTHONPATH=. python tools/eval_baselines.py [train_frames=240] [test_frames=50]
-        [tpose_train=40] [tpose_test=16] [seed=0] [noise=false] [data=DIR] [threads=2]
+        [tpose_train=40] [tpose_test=16] [seed=0] [noise=false] [data=DIR] [threads=2] [progress=true]
         [clf.n_trees=6] [clf.n_per_image=400] [clf.radius=120] [est.n_points=2048] ...
 
 `clf.*` are `fit_part_classifier_chunks` keywords, `est.*` `BodyPartPoseEstimator` ones;
@@ -31,6 +33,7 @@ import time
 from typing import Any, Dict, Iterator, List, Tuple
 
 import torch
+from tqdm.auto import tqdm
 
 from cascade_torch.baselines.body_parts import (
     BodyPartPoseEstimator,
@@ -48,13 +51,13 @@ from cascade_torch.calibrate import (
     tpose_frames,
 )
 from cascade_torch.camera import Camera
-from cascade_torch.metrics import pose_metrics
+from cascade_torch.metrics import pose_metrics, summary_text
 from cascade_torch.skeleton import LENGTH_NAMES, Skeleton
 
 DEFAULTS: Dict[str, Any] = {
     "train_frames": 240, "test_frames": 50, "offset_frames": 40, "chunk": 40,
     "tpose_train": 40, "tpose_test": 16, "seed": 0, "noise": False, "data": None, "protocol": "clip",
-    "threads": 2,
+    "threads": 2, "progress": True,
 }
 
 
@@ -102,8 +105,13 @@ def frames_source(cfg: Dict[str, Any], split: str, n: int, seed: int, camera: Ca
         yield synthetic_frames(min(step, n - s), seed=seed * 1000 + i, camera=camera, noise=noise)
 
 
+def _chunks(n: int, step: int) -> int:
+    return -(-int(n) // int(step))
+
+
 def main(argv: List[str]) -> Dict[str, Any]:
     cfg, clf_kw, est_kw, tclf_kw = parse(argv)
+    quiet = not cfg["progress"]
     torch.set_num_threads(int(cfg["threads"]))
     t_all = time.perf_counter()
     sk = Skeleton.default()
@@ -128,11 +136,14 @@ def main(argv: List[str]) -> Dict[str, Any]:
     def train_chunks():
         nonlocal kept
         it = frames_source(cfg, "train", int(cfg["train_frames"]), 2 * seed + 1, camera, noise)
+        bar = tqdm(total=_chunks(cfg["train_frames"], cfg["chunk"]), desc="baseline: render + fit", unit="chunk",
+                   disable=quiet)
         while True:
             t0 = time.perf_counter()
             try:
                 c = next(it)
             except StopIteration:
+                bar.close()
                 return
             T["render_s"] += time.perf_counter() - t0
             if kept < int(cfg["offset_frames"]):
@@ -140,6 +151,7 @@ def main(argv: List[str]) -> Dict[str, Any]:
                 keep.append({k: v[:take] for k, v in c.items()})
                 kept += take
             yield c["depth"], c["labels"]
+            bar.update(1)
 
     t0 = time.perf_counter()
     clf = fit_part_classifier_chunks(train_chunks(), **clf_kw)
@@ -152,7 +164,9 @@ def main(argv: List[str]) -> Dict[str, Any]:
 
     preds, gts, correct, total, per_class_hit, per_class_n = [], [], 0, 0, torch.zeros(23), torch.zeros(23)
     infer_s, n_test = 0.0, 0
-    for c in frames_source(cfg, "test", int(cfg["test_frames"]), 2 * seed + 2, camera, noise):
+    for c in tqdm(frames_source(cfg, "test", int(cfg["test_frames"]), 2 * seed + 2, camera, noise),
+                  total=_chunks(cfg["test_frames"], cfg["chunk"]), desc="baseline: test", unit="chunk",
+                  disable=quiet):
         t0 = time.perf_counter()
         pts, valid, probs, pos = est.pixel_probabilities(c["depth"])
         modes, mass = est.surface_modes(pts, valid, probs)
@@ -195,7 +209,7 @@ def main(argv: List[str]) -> Dict[str, Any]:
     T["calibration_fit_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     got = torch.stack([calibrate(te["depth"][i], camera, tpose_est, sk, model=model)
-                       for i in range(te["depth"].shape[0])])
+                       for i in tqdm(range(te["depth"].shape[0]), desc="calibrate", unit="subject", disable=quiet)])
     T["calibrate_ms_per_subject"] = 1000.0 * (time.perf_counter() - t0) / te["depth"].shape[0]
     joints = tpose_est(te["depth"])
     raw = torch.stack([bones_from_joints(joints[i], sk) for i in range(joints.shape[0])])
@@ -227,5 +241,19 @@ def main(argv: List[str]) -> Dict[str, Any]:
     return out
 
 
+def summary(out: Dict[str, Any]) -> str:
+    """The figures a person reads first (the JSON line holds them all)."""
+    c = out["calibration"]
+    return "\n".join([
+        summary_text(out, "Kinect-like baseline") + f", pixel accuracy {out['pixel_accuracy']:.2f}",
+        f"calibration: bone length error {c['length_error_cm']:.2f} cm (default bones "
+        f"{c['length_error_cm_default_bones']:.2f} cm), {c['n_subjects']} subjects; "
+        f"total {out['timings']['total_s']:.1f} s",
+    ])
+
+
 if __name__ == "__main__":
-    print(json.dumps(main(sys.argv[1:])))
+    result = main(sys.argv[1:])
+    sys.stderr.flush()
+    print(summary(result))
+    print(json.dumps(result))

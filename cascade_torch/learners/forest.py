@@ -515,7 +515,7 @@ class FlatForest(nn.Module):
         self = cls.__new__(cls)
         nn.Module.__init__(self)
         for n in _BUFFERS:
-            self.register_buffer(n, state[prefix + n].detach().clone())
+            self.register_buffer(n, state[prefix + n].detach().clone(memory_format=torch.contiguous_format))
         if self.leaf_value.dtype not in (torch.float32, torch.float16):
             raise ForestError(f"leaf_value dtype {self.leaf_value.dtype}: expected float32 or float16")
         if self.meta.numel() != 5:
