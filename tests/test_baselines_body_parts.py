@@ -18,10 +18,10 @@ from cascade_torch.baselines.body_parts import (
     synthetic_frames,
     weighted_mean_shift,
 )
-from cascade_torch.body import N_PARTS
-from cascade_torch.camera import Camera
-from cascade_torch.metrics import pose_metrics
-from cascade_torch.skeleton import Skeleton
+from cascade_torch.skeleton.body import N_PARTS
+from cascade_torch.camera.pinhole import Camera
+from cascade_torch.evaluation.metrics import pose_metrics
+from cascade_torch.skeleton.definition import Skeleton
 
 CLF = dict(n_per_image=300, n_features=120, n_trees=4, max_depth=16, seed=3)
 EST = dict(n_points=768, smooth_sources=256, max_votes=192)

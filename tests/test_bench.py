@@ -4,8 +4,10 @@ import json
 
 import pytest
 
-from cascade_torch.bench import main, profile_stages, profile_table, synthetic_model
-from cascade_torch.export import build_module, export, sample_frames
+from cascade_torch.cli.bench import main
+from cascade_torch.runtime.bench import profile_stages, profile_table
+from cascade_torch.testing.synthetic import synthetic_model
+from cascade_torch.runtime.export import build_module, export, sample_frames
 
 KEYS = ("fps_single_frame_1thread", "fps_batched", "batch_size", "ms_per_frame_p50", "ms_per_frame_p99", "threads")
 

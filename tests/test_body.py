@@ -3,8 +3,8 @@
 import pytest
 import torch
 
-from cascade_torch.body import N_BONES, N_PARTS, PART_NAMES, BodyModel, BodySampler, BonesShapeError, check_bones
-from cascade_torch.skeleton import BONE_NAMES, Skeleton
+from cascade_torch.skeleton.body import N_BONES, N_PARTS, PART_NAMES, BodyModel, BodySampler, BonesShapeError, check_bones
+from cascade_torch.skeleton.definition import BONE_NAMES, Skeleton
 
 
 def test_parts_cover_the_segments():
@@ -108,7 +108,7 @@ def test_sampler_hydra_kwargs():
     from hydra.utils import instantiate
     from omegaconf import OmegaConf
 
-    cfg = OmegaConf.create({"_target_": "cascade_torch.body.BodySampler", "height": [1.6, 1.7],
+    cfg = OmegaConf.create({"_target_": "cascade_torch.skeleton.body.BodySampler", "height": [1.6, 1.7],
                             "limb_scale": 0.03, "girth_scale": 0.1, "seed": 5})
     s = instantiate(cfg)
     h = BodyModel().height(s.sample(20))

@@ -5,8 +5,8 @@ import torch
 
 from cascade_torch import BACKGROUND
 from cascade_torch.baselines.body_parts import BodyPartPoseEstimator, fit_part_classifier
-from cascade_torch.body import BodyModel, BodySampler
-from cascade_torch.calibrate import (
+from cascade_torch.skeleton.body import BodyModel, BodySampler
+from cascade_torch.baselines.calibrate import (
     CalibrationError,
     bones_from_joints,
     calibrate,
@@ -18,8 +18,8 @@ from cascade_torch.calibrate import (
     tpose_frames,
     tpose_poses,
 )
-from cascade_torch.camera import Camera
-from cascade_torch.skeleton import LENGTH_NAMES, Skeleton
+from cascade_torch.camera.pinhole import Camera
+from cascade_torch.skeleton.definition import LENGTH_NAMES, Skeleton
 
 NL = len(LENGTH_NAMES)
 

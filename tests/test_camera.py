@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from cascade_torch import BACKGROUND
-from cascade_torch.camera import Camera, CameraConfigError, backproject_depth, pixel_rays, project_points
+from cascade_torch.camera.pinhole import Camera, CameraConfigError, backproject_depth, pixel_rays, project_points
 
 
 def test_kinect_v2_intrinsics():
@@ -86,7 +86,7 @@ def test_hydra_instantiate():
     from hydra.utils import instantiate
     from omegaconf import OmegaConf
 
-    cfg = OmegaConf.create({"_target_": "cascade_torch.camera.Camera", "width": 512, "height": 424,
+    cfg = OmegaConf.create({"_target_": "cascade_torch.camera.pinhole.Camera", "width": 512, "height": 424,
                             "fx": 365.5, "fy": 365.5, "cx": 255.5, "cy": 211.5})
     cam = instantiate(cfg)
     assert isinstance(cam, Camera) and cam.to_dict() == Camera.kinect_v2().to_dict()

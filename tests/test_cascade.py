@@ -6,14 +6,14 @@ import pytest
 import torch
 
 from cascade_torch import BACKGROUND
-from cascade_torch.camera import Camera
-from cascade_torch.cascade import (CascadeConfig, CascadedPoseRegressor, CascadeFitter, CheckpointError, FrameSet,
+from cascade_torch.camera.pinhole import Camera
+from cascade_torch.model.cascade import (CascadeConfig, CascadedPoseRegressor, CascadeFitter, CheckpointError, FrameSet,
                                    LinearLearner, fit_cascade)
-from cascade_torch.features import CompactDepth
+from cascade_torch.model.features import CompactDepth
 from cascade_torch.learners.forest import ForestLearner
-from cascade_torch.metrics import pose_metrics
-from cascade_torch.render import render
-from cascade_torch.skeleton import Skeleton
+from cascade_torch.evaluation.metrics import pose_metrics
+from cascade_torch.render.raster import render
+from cascade_torch.skeleton.definition import Skeleton
 
 CAM = Camera(width=128, height=106, fx=91.375, fy=91.375, cx=63.5, cy=52.5)  # Kinect v2 at quarter size
 
@@ -334,7 +334,7 @@ def test_perturbed_start_trains_a_tracking_cascade(data):
         fitter.fit_stage()
     assert fitter._errors(fitter._val)["mean_joint_error_cm"] < start
     # the exported runtime refines a given start pose the same way (tracking)
-    from cascade_torch.runtime import FastCascade
+    from cascade_torch.runtime.compile import FastCascade
 
     q0 = fitter._perturbed(val.q_star, 1)
     with torch.no_grad():

@@ -8,7 +8,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from cascade_torch.config import (
+from cascade_torch.config.validate import (
     ConfigError,
     skeleton_signature,
     validate_evaluate_config,
@@ -115,7 +115,7 @@ def test_missing_data_folders_are_refused(tmp_path):
 
 
 def test_trainer_checkpoint_of_another_skeleton_is_refused(tmp_path):
-    from cascade_torch.trainer import CHECKPOINT_FORMAT
+    from cascade_torch.training.trainer import CHECKPOINT_FORMAT
 
     sig = skeleton_signature()
     sig["dof_names"] = sig["dof_names"][:-1]
@@ -130,8 +130,8 @@ def test_trainer_checkpoint_of_another_skeleton_is_refused(tmp_path):
 
 
 def _tiny_model():
-    from cascade_torch.camera import Camera
-    from cascade_torch.cascade import CascadedPoseRegressor
+    from cascade_torch.camera.pinhole import Camera
+    from cascade_torch.model.cascade import CascadedPoseRegressor
 
     return CascadedPoseRegressor(Camera(64, 53, 45.7, 45.7, 31.5, 26.0))
 

@@ -13,13 +13,13 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from cascade_torch.body import BodyModel, BodySampler
-from cascade_torch.camera import Camera
+from cascade_torch.skeleton.body import BodyModel, BodySampler
+from cascade_torch.camera.pinhole import Camera
 from cascade_torch.data import DatasetWriter, DepthDataset, MocapFolderSource, ProceduralSource, make_source
 from cascade_torch.data import build as B
 from cascade_torch.data.procedural import body_bounds
 from cascade_torch.data.sources import shared_data_dir
-from cascade_torch.skeleton import Skeleton
+from cascade_torch.skeleton.definition import Skeleton
 
 REPO = Path(__file__).resolve().parents[1]
 CONF = str(REPO / "conf")

@@ -5,10 +5,10 @@ import math
 import pytest
 import torch
 
-from cascade_torch.body import BodyModel
+from cascade_torch.skeleton.body import BodyModel
 from cascade_torch.data.procedural import (FPS, ProceduralSource, _Composer, _gait, _Rand, body_bounds,
                                            generate_clip)
-from cascade_torch.skeleton import Skeleton
+from cascade_torch.skeleton.definition import Skeleton
 
 
 @pytest.fixture(scope="module")

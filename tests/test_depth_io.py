@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from cascade_torch import BACKGROUND
-from cascade_torch.depth_io import (DepthFileError, check_shape, extract_foreground, fit_to_camera, list_inputs,
+from cascade_torch.camera.depth_io import (DepthFileError, check_shape, extract_foreground, fit_to_camera, list_inputs,
                                     read_depth)
 
 H, W = 424, 512

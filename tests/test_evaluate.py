@@ -10,7 +10,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from cascade_torch.config import ConfigError
+from cascade_torch.config.validate import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = str(ROOT / "conf")
@@ -35,7 +35,7 @@ def _one_thread():
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     """A smoke run trained in-process (seconds)."""
-    from cascade_torch.train import train
+    from cascade_torch.training.train import train
 
     root = tmp_path_factory.mktemp("work")
     out = root / "run"
@@ -46,7 +46,7 @@ def run(tmp_path_factory):
 
 
 def test_evaluate_reproduces_the_runs_test_metrics_and_writes_the_table(run, tmp_path):
-    from cascade_torch.evaluate import evaluate
+    from cascade_torch.evaluation.evaluate import evaluate
 
     root, out, result = run
     for ck in (out / "model.safetensors", out / "checkpoints" / "last.ckpt"):
@@ -68,7 +68,7 @@ def test_evaluate_reproduces_the_runs_test_metrics_and_writes_the_table(run, tmp
 
 
 def test_evaluate_refuses_another_cameras_data(run, tmp_path):
-    from cascade_torch.evaluate import evaluate
+    from cascade_torch.evaluation.evaluate import evaluate
 
     root, out, _ = run
     cfg = _compose("evaluate", root, tmp_path, f"checkpoint={out / 'model.safetensors'}", "camera=half_res")
@@ -103,7 +103,7 @@ def test_a_model_copied_out_of_its_run_folder_keeps_its_camera(run, tmp_path):
     Kinect v2 camera would not fit its 64 x 53 input)."""
     import shutil
 
-    from cascade_torch.evaluate import evaluate
+    from cascade_torch.evaluation.evaluate import evaluate
 
     root, out, _ = run
     alone = tmp_path / "elsewhere" / "model.safetensors"
@@ -116,7 +116,7 @@ def test_a_model_copied_out_of_its_run_folder_keeps_its_camera(run, tmp_path):
 
 
 def test_split_all_scores_every_frame(run, tmp_path):
-    from cascade_torch.evaluate import evaluate
+    from cascade_torch.evaluation.evaluate import evaluate
 
     root, out, result = run
     cfg = _compose("evaluate", root, tmp_path, f"checkpoint={out / 'model.safetensors'}", "split=all")

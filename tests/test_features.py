@@ -7,11 +7,11 @@ import pytest
 import torch
 
 from cascade_torch import BACKGROUND
-from cascade_torch.camera import Camera
-from cascade_torch.features import (CompactDepth, FeatureSpec, candidate_joints, compute_features,
+from cascade_torch.camera.pinhole import Camera
+from cascade_torch.model.features import (CompactDepth, FeatureSpec, candidate_joints, compute_features,
                                     features_from_image, joint_probe_radii, part_radius_ratios, probe_matrix,
                                     sample_features)
-from cascade_torch.skeleton import Skeleton
+from cascade_torch.skeleton.definition import Skeleton
 
 
 @pytest.fixture(scope="module")

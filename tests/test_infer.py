@@ -11,9 +11,10 @@ import pytest
 import torch
 
 from cascade_torch import BACKGROUND
-from cascade_torch.bench import synthetic_model
-from cascade_torch.export import export, sample_frames
-from cascade_torch.infer import Estimator, InferError, main
+from cascade_torch.testing.synthetic import synthetic_model
+from cascade_torch.runtime.export import export, sample_frames
+from cascade_torch.cli.infer import main
+from cascade_torch.runtime.infer import Estimator, InferError
 
 
 @pytest.fixture(scope="module")

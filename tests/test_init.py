@@ -4,12 +4,12 @@ import pytest
 import torch
 
 from cascade_torch import BACKGROUND
-from cascade_torch.camera import Camera
-from cascade_torch.features import CompactDepth
-from cascade_torch.init import (DEFAULT_ROOT, fit_root_offset, foreground_points, initial_pose, mean_shift,
+from cascade_torch.camera.pinhole import Camera
+from cascade_torch.model.features import CompactDepth
+from cascade_torch.model.init import (DEFAULT_ROOT, fit_root_offset, foreground_points, initial_pose, mean_shift,
                                 root_mode)
-from cascade_torch.render import render
-from cascade_torch.skeleton import Skeleton
+from cascade_torch.render.raster import render
+from cascade_torch.skeleton.definition import Skeleton
 
 CAM = Camera(width=128, height=106, fx=91.375, fy=91.375, cx=63.5, cy=52.5)  # Kinect v2 at quarter size
 

@@ -3,8 +3,8 @@
 import pytest
 import torch
 
-from cascade_torch.metrics import METRIC_KEYS, accuracy_curve, group_errors_cm, per_frame_errors, pose_metrics
-from cascade_torch.skeleton import Skeleton
+from cascade_torch.evaluation.metrics import METRIC_KEYS, accuracy_curve, group_errors_cm, per_frame_errors, pose_metrics
+from cascade_torch.skeleton.definition import Skeleton
 
 
 @pytest.fixture(scope="module")

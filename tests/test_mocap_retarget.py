@@ -7,7 +7,7 @@ import torch
 from cascade_torch import mocap
 from cascade_torch.mocap import Motion
 from cascade_torch.mocap.retarget import RetargetError, detect_map, retarget
-from cascade_torch.skeleton import Skeleton
+from cascade_torch.skeleton.definition import Skeleton
 
 DATA = mocap.default_data_dir()
 needs_data = pytest.mark.skipif(

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from cascade_torch.module import (
+from cascade_torch.training.module import (
     CascadeModule,
     DepthDataModule,
     data_spec,
@@ -21,9 +21,9 @@ from cascade_torch.module import (
 )
 
 # 64 x 53 pixels: the Kinect v2 field of view at 1/8 of its resolution.
-CAMERA = {"_target_": "cascade_torch.camera.Camera", "width": 64, "height": 53, "fx": 45.6875, "fy": 45.6875,
+CAMERA = {"_target_": "cascade_torch.camera.pinhole.Camera", "width": 64, "height": 53, "fx": 45.6875, "fy": 45.6875,
           "cx": 31.5, "cy": 26.0, "near": 0.5, "far": 4.5}
-BODY = {"_target_": "cascade_torch.body.BodySampler", "seed": 0}
+BODY = {"_target_": "cascade_torch.skeleton.body.BodySampler", "seed": 0}
 DATA = {"name": "procedural", "source": {"kind": "procedural", "n_clips": 6, "frames_per_clip": 40, "seed": None},
         "max_frames": 90, "min_joint_motion": 0.02, "views_per_pose": 1, "batch_size": 64,
         "split": {"train": 0.6, "val": 0.2, "test": 0.2}, "path": None, "protocol": "random_frame"}
@@ -48,7 +48,7 @@ def dm(tmp_path_factory):
 
 
 def _module(stages=(1, 1, 1)):
-    from cascade_torch.cascade import CascadeConfig, LinearLearner
+    from cascade_torch.model.cascade import CascadeConfig, LinearLearner
 
     cfg = CascadeConfig(root_stages=stages[0], torso_stages=stages[1], limb_stages=stages[2], n_features=24,
                         seed=1, init_points=256)
@@ -138,7 +138,7 @@ def test_skip_group_shortens_the_plan_and_survives_state_dict(dm):
 
 
 def test_load_model_reads_trainer_checkpoints(dm, tmp_path):
-    from cascade_torch.trainer import Trainer
+    from cascade_torch.training.trainer import Trainer
 
     m = _module()
     tr = Trainer(default_root_dir=tmp_path, max_stages=2, enable_progress_bar=False)
@@ -150,8 +150,8 @@ def test_load_model_reads_trainer_checkpoints(dm, tmp_path):
 
 
 def test_overlay_draws_both_skeletons(dm):
-    from cascade_torch.camera import Camera
-    from cascade_torch.skeleton import Skeleton
+    from cascade_torch.camera.pinhole import Camera
+    from cascade_torch.skeleton.definition import Skeleton
 
     ds = dm.dataset("val")
     b = ds.batch([0])
@@ -186,9 +186,9 @@ def test_normalise_stage_logs_and_thresholds():
 
 
 def test_reporting_learner_forwards_out_of_bag_fits():
-    from cascade_torch.cascade import LinearLearner
+    from cascade_torch.model.cascade import LinearLearner
     from cascade_torch.learners.forest import ForestLearner
-    from cascade_torch.module import _ReportingLearner
+    from cascade_torch.training.module import _ReportingLearner
 
     seen = []
     x, y = torch.randn(64, 5), torch.randn(64, 2)

@@ -6,10 +6,10 @@ import pytest
 import torch
 
 from cascade_torch import BACKGROUND
-from cascade_torch.camera import Camera
-from cascade_torch.noise import KinectNoise, axial_sigma, incidence_cosine
-from cascade_torch.render import render
-from cascade_torch.skeleton import Skeleton
+from cascade_torch.camera.pinhole import Camera
+from cascade_torch.render.noise import KinectNoise, axial_sigma, incidence_cosine
+from cascade_torch.render.raster import render
+from cascade_torch.skeleton.definition import Skeleton
 
 CAM = Camera.kinect_v2()
 # Planes are rendered by a small camera with the Kinect's angular resolution: the noise
@@ -177,7 +177,7 @@ def test_hydra_kwargs_and_shape_check():
     from hydra.utils import instantiate
     from omegaconf import OmegaConf
 
-    nz = instantiate(OmegaConf.create({"_target_": "cascade_torch.noise.KinectNoise", "lateral": False,
+    nz = instantiate(OmegaConf.create({"_target_": "cascade_torch.render.noise.KinectNoise", "lateral": False,
                                        "grazing_deg": [70, 80], "lateral_sigma_px": 1.0}))
     assert isinstance(nz, KinectNoise) and not nz.lateral
     with pytest.raises(ValueError, match=r"\(B, H, W\)"):

@@ -5,10 +5,10 @@ import math
 import pytest
 import torch
 
-from cascade_torch.objectives import (OBJECTIVES, EulerResidual, JointPosition, LineSearchError, PoseGradient,
+from cascade_torch.model.objectives import (OBJECTIVES, EulerResidual, JointPosition, LineSearchError, PoseGradient,
                                       joints_moved_by, line_search, make_objective, root_aligned_frame, step_loss,
                                       wrap_angle)
-from cascade_torch.skeleton import Skeleton
+from cascade_torch.skeleton.definition import Skeleton
 
 
 @pytest.fixture(scope="module")

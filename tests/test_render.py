@@ -6,12 +6,12 @@ import pytest
 import torch
 
 import cascade_torch
-from cascade_torch import render as R
-from cascade_torch.body import BodyModel, BodySampler, PART_NAMES
-from cascade_torch.camera import Camera
-from cascade_torch.noise import KinectNoise
-from cascade_torch.render import BACKGROUND, DepthRenderer, raycast_reference, render
-from cascade_torch.skeleton import Skeleton
+from cascade_torch.render import raster as R
+from cascade_torch.skeleton.body import BodyModel, BodySampler, PART_NAMES
+from cascade_torch.camera.pinhole import Camera
+from cascade_torch.render.noise import KinectNoise
+from cascade_torch.render.raster import BACKGROUND, DepthRenderer, raycast_reference, render
+from cascade_torch.skeleton.definition import Skeleton
 
 SK = Skeleton.default()
 BONES = SK.default_bones()

@@ -5,17 +5,17 @@ import pytest
 import torch
 
 from cascade_torch import BACKGROUND
-from cascade_torch.bench import synthetic_model
-from cascade_torch.cascade import CascadedPoseRegressor, LinearStageRegressor, Stage
-from cascade_torch.camera import Camera
-from cascade_torch.export import sample_frames
-from cascade_torch.features import sample_features
-from cascade_torch.init import foreground_points, mean_shift, mean_shift_cm
+from cascade_torch.testing.synthetic import synthetic_model
+from cascade_torch.model.cascade import CascadedPoseRegressor, LinearStageRegressor, Stage
+from cascade_torch.camera.pinhole import Camera
+from cascade_torch.runtime.export import sample_frames
+from cascade_torch.model.features import sample_features
+from cascade_torch.model.init import foreground_points, mean_shift, mean_shift_cm
 from cascade_torch.learners.forest import fit_forest
-from cascade_torch.runtime import (FastCascade, RuntimeBuildError, block_tables, check_fk_plan, compose_affine,
+from cascade_torch.runtime.compile import (FastCascade, RuntimeBuildError, block_tables, check_fk_plan, compose_affine,
                                    fk_plan, forest_arrays, foreground_points_fast,
                                    grid_rays)
-from cascade_torch.skeleton import Skeleton
+from cascade_torch.skeleton.definition import Skeleton
 
 TOL = 1e-5
 

@@ -14,14 +14,14 @@ import pytest
 import torch
 from torch import Tensor, nn
 
-from cascade_torch.cascade import CascadeConfig, LinearLearner
+from cascade_torch.model.cascade import CascadeConfig, LinearLearner
 from cascade_torch.learners.forest import ForestLearner
-from cascade_torch.module import CascadeModule, DepthDataModule, evaluate_model, load_model
-from cascade_torch.trainer import Trainer
+from cascade_torch.training.module import CascadeModule, DepthDataModule, evaluate_model, load_model
+from cascade_torch.training.trainer import Trainer
 
-CAMERA = {"_target_": "cascade_torch.camera.Camera", "width": 64, "height": 53, "fx": 45.6875, "fy": 45.6875,
+CAMERA = {"_target_": "cascade_torch.camera.pinhole.Camera", "width": 64, "height": 53, "fx": 45.6875, "fy": 45.6875,
           "cx": 31.5, "cy": 26.0, "near": 0.5, "far": 4.5}
-BODY = {"_target_": "cascade_torch.body.BodySampler", "seed": 0}
+BODY = {"_target_": "cascade_torch.skeleton.body.BodySampler", "seed": 0}
 DATA = {"name": "procedural", "source": {"kind": "procedural", "n_clips": 6, "frames_per_clip": 40, "seed": None},
         "max_frames": 90, "min_joint_motion": 0.02, "views_per_pose": 1, "batch_size": 64,
         "split": {"train": 0.6, "val": 0.2, "test": 0.2}, "path": None, "protocol": "random_frame"}
@@ -164,7 +164,7 @@ def test_the_thread_count_does_not_change_predictions_or_metrics(dm, tmp_path):
 
 
 def test_exact_mean_is_independent_of_order_and_threads():
-    from cascade_torch.metrics import exact_mean
+    from cascade_torch.evaluation.metrics import exact_mean
 
     x = torch.randn(300_000, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 1e3
     perm = torch.randperm(x.numel(), generator=torch.Generator().manual_seed(1))
@@ -175,7 +175,7 @@ def test_exact_mean_is_independent_of_order_and_threads():
 def test_train_gives_the_caller_its_thread_count_back(tmp_path):
     from hydra import compose, initialize_config_dir
 
-    from cascade_torch.train import train
+    from cascade_torch.training.train import train
     from pathlib import Path
 
     conf = str(Path(__file__).resolve().parents[1] / "conf")

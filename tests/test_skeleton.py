@@ -5,7 +5,7 @@ import io
 import pytest
 import torch
 
-from cascade_torch.skeleton import Skeleton
+from cascade_torch.skeleton.definition import Skeleton
 
 
 @pytest.fixture(scope="module")
@@ -138,7 +138,7 @@ def test_bad_shapes_raise(sk: Skeleton) -> None:
 def test_chunked_and_threaded_paths_agree(sk: Skeleton) -> None:
     """Many poses cross chunk boundaries and, with 2 threads, run in parallel parts;
     every pose must come out as if it were alone."""
-    from cascade_torch.skeleton import PARALLEL_MIN_POSES
+    from cascade_torch.skeleton.definition import PARALLEL_MIN_POSES
 
     n = 2 * PARALLEL_MIN_POSES + 37
     q = _random_poses(sk, n, seed=8).float()

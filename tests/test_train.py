@@ -87,8 +87,8 @@ def test_sigkill_after_first_checkpoint_then_resume_is_byte_identical(full_run, 
     # Resuming with another setting is refused before any work, naming the key (in-process: cheaper).
     from hydra import compose, initialize_config_dir
 
-    from cascade_torch.config import ConfigError
-    from cascade_torch.train import train
+    from cascade_torch.config.validate import ConfigError
+    from cascade_torch.training.train import train
 
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose("train", overrides=["+exp=smoke", "seed=7", f"paths.root_dir={ROOT}", f"paths.output_dir={run_b}",

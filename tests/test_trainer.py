@@ -12,7 +12,8 @@ from typing import Any, Dict, List
 import pytest
 import torch
 
-from cascade_torch.trainer import (
+from cascade_torch.io.atomic import atomic_write_bytes
+from cascade_torch.training.trainer import (
     CHECKPOINT_FORMAT,
     Callback,
     CheckpointError,
@@ -21,7 +22,6 @@ from cascade_torch.trainer import (
     ProgressBar,
     TensorBoardLogger,
     Trainer,
-    atomic_write_bytes,
     flatten_logs,
     load_checkpoint,
 )

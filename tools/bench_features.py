@@ -15,13 +15,13 @@ from types import SimpleNamespace
 import torch
 
 from cascade_torch import BACKGROUND
-from cascade_torch.features import CompactDepth, compute_features, sample_features
-from cascade_torch.skeleton import Skeleton
+from cascade_torch.model.features import CompactDepth, compute_features, sample_features
+from cascade_torch.skeleton.definition import Skeleton
 
 
 def _camera():
     try:
-        from cascade_torch.camera import Camera
+        from cascade_torch.camera.pinhole import Camera
 
         return Camera.kinect_v2()
     except Exception:  # camera.py not there yet: the same intrinsics by hand

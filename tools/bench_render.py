@@ -19,11 +19,11 @@ import time
 
 import torch
 
-from cascade_torch.body import BodySampler
-from cascade_torch.camera import Camera
-from cascade_torch.noise import KinectNoise
-from cascade_torch.render import DepthRenderer
-from cascade_torch.skeleton import Skeleton
+from cascade_torch.skeleton.body import BodySampler
+from cascade_torch.camera.pinhole import Camera
+from cascade_torch.render.noise import KinectNoise
+from cascade_torch.render.raster import DepthRenderer
+from cascade_torch.skeleton.definition import Skeleton
 
 
 def random_poses(n: int, g: torch.Generator) -> torch.Tensor:

@@ -22,7 +22,7 @@ os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")  # read once, at torch's firs
 
 import torch  # noqa: E402
 
-from cascade_torch.skeleton import Skeleton  # noqa: E402
+from cascade_torch.skeleton.definition import Skeleton  # noqa: E402
 
 
 def _median_time(fn, repeats: int) -> float:

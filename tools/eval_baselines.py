@@ -40,8 +40,8 @@ from cascade_torch.baselines.body_parts import (
     fit_part_classifier_chunks,
     synthetic_frames,
 )
-from cascade_torch.body import BodyModel
-from cascade_torch.calibrate import (
+from cascade_torch.skeleton.body import BodyModel
+from cascade_torch.baselines.calibrate import (
     bones_from_joints,
     calibrate,
     default_height,
@@ -50,9 +50,9 @@ from cascade_torch.calibrate import (
     length_errors_cm,
     tpose_frames,
 )
-from cascade_torch.camera import Camera
-from cascade_torch.metrics import pose_metrics, summary_text
-from cascade_torch.skeleton import LENGTH_NAMES, Skeleton
+from cascade_torch.camera.pinhole import Camera
+from cascade_torch.evaluation.metrics import pose_metrics, summary_text
+from cascade_torch.skeleton.definition import LENGTH_NAMES, Skeleton
 
 DEFAULTS: Dict[str, Any] = {
     "train_frames": 240, "test_frames": 50, "offset_frames": 40, "chunk": 40,
@@ -117,7 +117,7 @@ def main(argv: List[str]) -> Dict[str, Any]:
     sk = Skeleton.default()
     noise = None
     if cfg["noise"]:
-        from cascade_torch.noise import KinectNoise
+        from cascade_torch.render.noise import KinectNoise
 
         noise = KinectNoise()
     camera = Camera.kinect_v2()

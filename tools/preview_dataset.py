@@ -25,7 +25,7 @@ import torch
 
 from cascade_torch import BACKGROUND
 from cascade_torch.data import DepthDataset
-from cascade_torch.skeleton import Skeleton
+from cascade_torch.skeleton.definition import Skeleton
 
 
 def _tile(depth: np.ndarray, labels: np.ndarray, uv: np.ndarray, parents: list, names: list,

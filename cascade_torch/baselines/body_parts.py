@@ -35,10 +35,10 @@ import torch
 from torch import Tensor, nn
 
 from .. import BACKGROUND
-from ..body import N_PARTS, PART_NAMES, BodyModel, BodySampler
-from ..camera import Camera
+from ..skeleton.body import N_PARTS, PART_NAMES, BodyModel, BodySampler
+from ..camera.pinhole import Camera
 from ..learners.forest import FlatForest
-from ..skeleton import Skeleton
+from ..skeleton.definition import Skeleton
 
 __all__ = [
     "JOINT_PARTS",
@@ -793,7 +793,7 @@ def synthetic_frames(n_frames: int, seed: int, camera: Optional[Camera] = None, 
     """
     from ..data.build import heights_above_floor, place
     from ..data.procedural import ProceduralSource
-    from ..render import DepthRenderer
+    from ..render.raster import DepthRenderer
 
     if not isinstance(n_frames, int) or n_frames < 1:
         raise BodyPartsError(f"n_frames must be an int >= 1, got {n_frames!r}")

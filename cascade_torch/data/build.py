@@ -54,16 +54,16 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torch import Tensor
 
-from ..body import BodyModel, BodySampler
-from ..camera import Camera
-from ..skeleton import Skeleton
+from ..skeleton.body import BodyModel, BodySampler
+from ..camera.pinhole import Camera
+from ..skeleton.definition import Skeleton
 from .dataset import DatasetWriter, encode_frames
 from .procedural import body_bounds
 from .sources import Clip, ClipSource, make_source
 
 __all__ = ["BuildConfigError", "build", "heights_above_floor", "place", "select_frames", "main"]
 
-_CONF_DIR = str(Path(__file__).resolve().parents[2] / "conf")
+from ..config import CONF_DIR as _CONF_DIR
 
 
 class BuildConfigError(ValueError):
@@ -306,7 +306,7 @@ def _noise_model(node: Any) -> Optional[torch.nn.Module]:
             from hydra.utils import instantiate
 
             return instantiate({"_target_": node["_target_"], **kwargs})
-        from ..noise import KinectNoise
+        from ..render.noise import KinectNoise
 
         return KinectNoise(**kwargs)
     except Exception as exc:
@@ -363,7 +363,7 @@ class _RenderWorker:
     """Renders and encodes batches; lives in the builder process or in each pool worker."""
 
     def __init__(self, camera: Mapping[str, float], noise_cfg: Any, threads: Optional[int]) -> None:
-        from ..render import DepthRenderer
+        from ..render.raster import DepthRenderer
 
         if threads:
             torch.set_num_threads(threads)
@@ -401,7 +401,7 @@ def _build(cfg: DictConfig, s: Dict[str, Any], t0: float) -> Dict[str, Any]:
     if camera is None:
         camera = Camera.kinect_v2()
     if not isinstance(camera, Camera):
-        raise BuildConfigError(f"camera: expected a cascade_torch.camera.Camera, got {type(camera).__name__}")
+        raise BuildConfigError(f"camera: expected a cascade_torch.camera.pinhole.Camera, got {type(camera).__name__}")
     sampler = _instantiate(cfg.get("body"), "body", None)
     if sampler is None:
         sampler = BodySampler()

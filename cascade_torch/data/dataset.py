@@ -498,7 +498,7 @@ class DepthDataset(torch.utils.data.Dataset):
         self._labels = raw("labels.u8", np.uint8, int(self._voff[-1]))
         self._mask = raw("mask.u8", np.uint8, int(self._moff[-1]))
         cam = load("camera")
-        from ..camera import Camera
+        from ..camera.pinhole import Camera
 
         w, h, fx, fy, cx, cy, near, far = (float(x) for x in cam)
         self.camera = Camera(width=int(w), height=int(h), fx=fx, fy=fy, cx=cx, cy=cy, near=near, far=far)

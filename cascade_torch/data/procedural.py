@@ -34,8 +34,8 @@ from typing import Callable, Dict, Iterator, List, Optional, Tuple
 import torch
 from torch import Tensor
 
-from ..body import PART_NAMES, BodyModel
-from ..skeleton import Skeleton
+from ..skeleton.body import PART_NAMES, BodyModel
+from ..skeleton.definition import Skeleton
 from .sources import Clip, ClipSource
 
 __all__ = ["FPS", "FOOT_PARTS", "ProceduralSource", "body_bounds", "generate_clip"]

@@ -149,7 +149,7 @@ class MocapFolderSource(ClipSource):
     @property
     def skeleton(self) -> torch.nn.Module:
         if self._skeleton is None:
-            from ..skeleton import Skeleton
+            from ..skeleton.definition import Skeleton
 
             self._skeleton = Skeleton.default()
         return self._skeleton

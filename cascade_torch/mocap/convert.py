@@ -15,7 +15,6 @@ direction_error_deg_p95, rigid_end_error_deg_median, frames_per_second, failed.
 """
 
 import json
-import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -27,6 +26,7 @@ import numpy as np
 from omegaconf import OmegaConf
 from tqdm import tqdm
 
+from ..io.atomic import atomic_write
 from . import find_clips, load
 from .errors import MocapParseError
 from .retarget import RetargetError, retarget
@@ -40,7 +40,7 @@ def _job(args: Tuple[str, str, float]) -> Dict:
     src, dst, fps = args
     import torch
 
-    from ..skeleton import Skeleton
+    from ..skeleton.definition import Skeleton
 
     torch.set_num_threads(1)
     if _SKELETON is None:
@@ -50,15 +50,15 @@ def _job(args: Tuple[str, str, float]) -> Dict:
         res = retarget(motion, _SKELETON)
     except (MocapParseError, RetargetError, ValueError, OSError) as exc:
         return {"source": src, "error": f"{type(exc).__name__}: {exc}"}
-    out = Path(dst)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        np.savez(
-            fh, q=res.q, fps=np.float32(fps), bones=res.bones, source=np.str_(src),
-            joint_names=np.array(motion.joint_names), direction_error_deg=res.direction_error_deg.astype(np.float16),
-        )
-    os.replace(tmp, out)
+    def write(tmp: str) -> None:
+        with open(tmp, "wb") as fh:
+            np.savez(
+                fh, q=res.q, fps=np.float32(fps), bones=res.bones, source=np.str_(src),
+                joint_names=np.array(motion.joint_names),
+                direction_error_deg=res.direction_error_deg.astype(np.float16),
+            )
+
+    atomic_write(dst, write)
     return {"source": src, "frames": int(res.q.shape[0]), "err": res.direction_error_deg.ravel(),
             "rigid": res.rigid_error_deg.ravel()}
 

@@ -27,7 +27,7 @@ from typing import Dict, List, Optional, Sequence, Tuple, Union
 import numpy as np
 import torch
 
-from ..skeleton import _CLAV_DROP, DEFAULT_LENGTHS, DEFAULT_RADII, LENGTH_NAMES, Skeleton
+from ..skeleton.definition import _CLAV_DROP, DEFAULT_LENGTHS, DEFAULT_RADII, LENGTH_NAMES, Skeleton
 from .motion import Motion
 
 # Our joint -> source point: a joint name, "mid:A,B" (midpoint), or "extend:A" (a point

@@ -1,7 +1,7 @@
 # The Kinect v2 intrinsics at half resolution (256 x 212): 4x fewer pixels to render,
 # for quick experiments and smoke tests. Depth features probe in metres, so the
 # cascade itself does not change.
-_target_: cascade_torch.camera.Camera
+_target_: cascade_torch.camera.pinhole.Camera
 width: 256
 height: 212
 fx: 182.75

@@ -37,5 +37,5 @@ placement:
   camera_height: [0.8, 1.1]     # camera above the floor (m); the camera is level
   lateral: 1.0                  # fraction of the sideways range that keeps the body in view
   margin_px: 2                  # free pixels at the image border
-# Kinect v2 sensor noise (cascade_torch.noise.KinectNoise keyword arguments), or null for exact depth.
+# Kinect v2 sensor noise (cascade_torch.render.noise.KinectNoise keyword arguments), or null for exact depth.
 noise: null

@@ -1,4 +1,4 @@
-# The cascaded pose regressor of the paper (cascade_torch.cascade.CascadeConfig):
+# The cascaded pose regressor of the paper (cascade_torch.model.cascade.CascadeConfig):
 # objective, stage counts (from the model/stages group: root, torso, per limb),
 # features per stage, probe radius of Eq. 8, unary share, initialisation.
 defaults:
@@ -6,7 +6,7 @@ defaults:
   - stages: s5_10_5
 
 cascade:
-  _target_: cascade_torch.cascade.CascadeConfig
+  _target_: cascade_torch.model.cascade.CascadeConfig
   # pose_gradient (the paper's, Eq. 3), joint_position (Sun et al. 2015: no kinematic
   # model) or euler (angle residual q* - q).
   objective: pose_gradient

@@ -1,6 +1,6 @@
-# The stage-wise trainer (cascade_torch.trainer.Trainer) and its callbacks.
+# The stage-wise trainer (cascade_torch.training.trainer.Trainer) and its callbacks.
 # Events, checkpoints and the final model all go into the Hydra run dir.
-_target_: cascade_torch.trainer.Trainer
+_target_: cascade_torch.training.trainer.Trainer
 default_root_dir: ${paths.output_dir}
 # Stop after this many stages in total (null: all); the run can be resumed later.
 max_stages: null
@@ -9,30 +9,30 @@ enable_checkpointing: true
 
 callbacks:
   model_checkpoint:
-    _target_: cascade_torch.trainer.ModelCheckpoint
+    _target_: cascade_torch.training.trainer.ModelCheckpoint
     dirpath: ${paths.output_dir}/checkpoints
     filename: last.ckpt
     # The final model as the cascade's save() writes it; sorts after checkpoints/.
     final_name: model.safetensors
     every_n_stages: 1
   progress_bar:
-    _target_: cascade_torch.trainer.ProgressBar
+    _target_: cascade_torch.training.trainer.ProgressBar
     leave: true
     mininterval: 1.0
   pose_images:
-    _target_: cascade_torch.trainer.PoseImageLogger
+    _target_: cascade_torch.training.trainer.PoseImageLogger
     n_images: ${n_log_images}
     every_n_stages: 5
   # Stop a stage group early when its validation error stops improving.
   early_stopping:
     enabled: false
-    _target_: cascade_torch.trainer.EarlyStopping
+    _target_: cascade_torch.training.trainer.EarlyStopping
     monitor: val_group_error_cm
     patience: 2
     min_delta: 0.0
 
 logger:
-  _target_: cascade_torch.trainer.TensorBoardLogger
+  _target_: cascade_torch.training.trainer.TensorBoardLogger
   save_dir: ${paths.output_dir}
   name: tensorboard
   flush_secs: 10

@@ -24,7 +24,7 @@ import torch
 from torch import Tensor
 
 from .features import CompactDepth, DepthSource, _intrinsics
-from .skeleton import Skeleton
+from ..skeleton.definition import Skeleton
 
 DEFAULT_ROOT = (0.0, 0.0, 2.5)
 

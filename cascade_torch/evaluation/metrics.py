@@ -15,7 +15,7 @@ from typing import Dict, Optional, Sequence, Union
 import torch
 from torch import Tensor
 
-from .skeleton import Skeleton
+from ..skeleton.definition import Skeleton
 
 METRIC_KEYS = ("mean_joint_error_cm", "per_joint_rmse_cm", "frac_under_4cm", "frac_under_6cm",
                "bone_length_error_cm", "n_frames")

@@ -21,11 +21,11 @@ smaller than `min_pixels` are reported as "no person".
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, List, Optional, Sequence, Tuple, Union
+from typing import List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from . import BACKGROUND
+from .. import BACKGROUND
 
 __all__ = ["DepthFileError", "DepthFrames", "Foreground", "list_inputs", "read_depth", "check_shape",
            "fit_to_camera", "extract_foreground", "DEPTH_SUFFIXES"]

@@ -17,7 +17,7 @@ from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
 import torch
 from torch import Tensor, nn
 
-from .skeleton import BONE_NAMES, DEFAULT_LENGTHS, DEFAULT_RADII, JOINT_NAMES, Skeleton
+from .definition import BONE_NAMES, DEFAULT_LENGTHS, DEFAULT_RADII, JOINT_NAMES, Skeleton
 
 __all__ = [
     "PART_NAMES",

@@ -7,7 +7,7 @@ convention lives in one place: OpenCV axes (x right, y down, z forward), pixel
 the z coordinate in metres (not the distance along the ray). The pure functions
 (`project_points`, `backproject_depth`, `pixel_rays`) script with TorchScript;
 `Camera` wraps them with validated intrinsics, builds from keyword arguments
-(Hydra: `_target_: cascade_torch.camera.Camera`) and round-trips through a dict.
+(Hydra: `_target_: cascade_torch.camera.pinhole.Camera`) and round-trips through a dict.
 """
 
 import math
@@ -16,7 +16,7 @@ from typing import Any, Dict, Mapping, Tuple
 import torch
 from torch import Tensor, nn
 
-from . import BACKGROUND
+from .. import BACKGROUND
 
 __all__ = [
     "CameraConfigError",

@@ -128,7 +128,7 @@ def _build(key: str, node: Any, fn: Optional[Callable[[Any], Any]] = None) -> An
 # ---------------------------------------------------------------------------- checks
 def _objectives() -> List[str]:
     try:
-        from . import objectives
+        from ..model import objectives
 
         for name in ("OBJECTIVES", "KNOWN_OBJECTIVES", "OBJECTIVE_NAMES"):
             known = getattr(objectives, name, None)
@@ -141,7 +141,7 @@ def _objectives() -> List[str]:
 
 def _forest_kinds() -> List[str]:
     try:
-        from .learners.forest import KINDS
+        from ..learners.forest import KINDS
 
         return list(KINDS)
     except ImportError:
@@ -208,7 +208,7 @@ def check_cascade(cfg: Any, prefix: str = "model.cascade") -> None:
 
 def _mocap_paths(cfg: Any) -> None:
     """For a mocap source: the data folder and every listed path must exist."""
-    from .data.sources import shared_data_dir
+    from ..data.sources import shared_data_dir
 
     if _get(cfg, "data.source.kind", None) != "mocap":
         return
@@ -233,7 +233,7 @@ def check_data(cfg: Any, prefix: str = "data") -> None:
         p = Path(str(path))
         if not p.is_dir():
             raise ConfigError(f"{prefix}.path", f"the dataset folder {str(p)!r} does not exist")
-        from .data.dataset import MANIFEST
+        from ..data.dataset import MANIFEST
 
         if not (p / MANIFEST).is_file():
             raise ConfigError(f"{prefix}.path", f"{str(p)!r} is not a finished dataset (no {MANIFEST}; build one "
@@ -276,7 +276,7 @@ def _thresholds(cfg: Any, key: str = "accuracy_thresholds_cm") -> None:
 
 def skeleton_signature() -> Dict[str, Any]:
     """What identifies the skeleton a checkpoint belongs to: DOF, joint and bone names."""
-    from .skeleton import BONE_NAMES, DOF_NAMES, JOINT_NAMES
+    from ..skeleton.definition import BONE_NAMES, DOF_NAMES, JOINT_NAMES
 
     return {"dof_names": list(DOF_NAMES), "joint_names": list(JOINT_NAMES), "bone_names": list(BONE_NAMES)}
 
@@ -287,7 +287,7 @@ def check_trainer_checkpoint(path: Any, key: str) -> Dict[str, Any]:
     Returns:
         the checkpoint dict.
     """
-    from .trainer import CheckpointError, load_checkpoint
+    from ..training.trainer import CheckpointError, load_checkpoint
 
     try:
         ckpt = load_checkpoint(path)
@@ -301,7 +301,7 @@ def check_trainer_checkpoint(path: Any, key: str) -> Dict[str, Any]:
 
 def check_model_file(path: Any, key: str = "checkpoint") -> Any:
     """A model file or trainer checkpoint that loads and belongs to our skeleton; returns the model."""
-    from .module import load_model
+    from ..training.module import load_model
 
     p = Path(str(path))
     if not p.is_file():

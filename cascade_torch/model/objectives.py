@@ -29,8 +29,8 @@ from typing import Callable, Dict, List, Optional, Tuple
 import torch
 from torch import Tensor
 
-from .metrics import exact_sum
-from .skeleton import Skeleton
+from ..evaluation.metrics import exact_sum
+from ..skeleton.definition import Skeleton
 
 OBJECTIVES: Tuple[str, ...] = ("pose_gradient", "joint_position", "euler")
 PRECONDITIONERS: Tuple[str, ...] = ("none", "jacobi", "gauss_newton")

@@ -23,11 +23,11 @@ from typing import Dict, List, Optional, Tuple
 import torch
 from torch import Tensor
 
-from . import BACKGROUND
-from .baselines.body_parts import BodyPartPoseEstimator, BodyPartsError, synthetic_frames
-from .body import BodySampler
-from .camera import Camera
-from .skeleton import LENGTH_NAMES, Skeleton
+from .. import BACKGROUND
+from .body_parts import BodyPartPoseEstimator, BodyPartsError, synthetic_frames
+from ..skeleton.body import BodySampler
+from ..camera.pinhole import Camera
+from ..skeleton.definition import LENGTH_NAMES, Skeleton
 
 __all__ = [
     "CalibrationError",
@@ -127,7 +127,7 @@ def foreground_height(depth: Tensor, camera: Camera, quantile: float = 0.0005) -
 
 def default_height(skeleton: Skeleton) -> float:
     """Standing height of the default bones (`body.BodyModel.height`), metres."""
-    from .body import BodyModel
+    from ..skeleton.body import BodyModel
 
     return float(BodyModel(skeleton).height(skeleton.default_bones().double().unsqueeze(0))[0])
 

@@ -34,8 +34,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from . import BACKGROUND, __version__
-from .init import is_foreground, mean_shift_cm, pose_from_mode
+from .. import BACKGROUND
+from ..model.init import is_foreground, mean_shift_cm, pose_from_mode
 
 __all__ = ["FastCascade", "FastStage", "RuntimeBuildError", "forest_arrays", "block_tables", "fk_plan",
            "stage_schedule", "compose_affine", "grid_rays", "foreground_points_fast"]

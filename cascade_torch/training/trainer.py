@@ -32,6 +32,8 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Union
 
 import torch
 
+from ..io.atomic import atomic_torch_save
+
 log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = "cascade_torch.trainer/1"
@@ -45,33 +47,6 @@ class CheckpointError(ValueError):
 
 
 # ---------------------------------------------------------------------------- helpers
-def atomic_write_bytes(path: PathLike, data: bytes) -> None:
-    """Write `data` to `path` so that readers see either the old file or the whole new one.
-
-    The bytes go to a temporary name in the same folder first, are flushed to
-    disk, and then replace `path` with `os.replace` (atomic on POSIX), so a
-    SIGKILL at any moment never leaves a truncated file under `path`.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def atomic_torch_save(obj: Any, path: PathLike) -> None:
-    """`torch.save(obj, path)` through a temporary file and `os.replace`."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def _duration(seconds: float) -> str:

@@ -24,7 +24,7 @@ from typing import Dict, List, Optional, Tuple
 import torch
 from torch import Tensor, nn
 
-from . import kinematics as K
+from ..ops import kinematics as K
 
 DOF_NAMES: List[str] = [
     "root_tx", "root_ty", "root_tz", "root_rx", "root_ry", "root_rz",

@@ -26,9 +26,9 @@ from typing import Dict, Iterator, Optional, Tuple
 import torch
 from torch import Tensor, nn
 
-from . import BACKGROUND
-from .body import BodyModel, Primitives, check_bones
-from .camera import Camera
+from .. import BACKGROUND
+from ..skeleton.body import BodyModel, Primitives, check_bones
+from ..camera.pinhole import Camera
 
 __all__ = ["BACKGROUND", "DepthRenderer", "render", "raycast_reference", "single_threaded_ops"]
 

@@ -46,14 +46,14 @@ from typing import Any, Dict, List, Optional, Tuple, Union
 import torch
 from torch import Tensor, nn
 
-from . import __version__
+from .. import __version__
 from .features import (FEATURE_MODES, CompactDepth, DepthSource, FeatureSpec, _intrinsics, compute_features,
                        features_from_image, probe_matrix, sample_features, source_len, source_select)
 from .init import (DEFAULT_ROOT, fit_root_offset, foreground_points, mean_shift, pose_from_mode, root_mode)
-from .metrics import exact_mean, group_errors_cm
+from ..evaluation.metrics import exact_mean, group_errors_cm
 from .objectives import (FEATURE_FRAMES, GN_PRIORS, OBJECTIVES, PRECONDITIONERS, TARGETS, Objective, line_search,
                          make_objective, root_feature_frames, root_frame_from_joints, step_loss)
-from .skeleton import Skeleton
+from ..skeleton.definition import Skeleton
 
 FORMAT = "cascade_torch.cascade"
 FORMAT_VERSION = 1
@@ -67,7 +67,7 @@ class CheckpointError(ValueError):
 # ------------------------------------------------------------------------- config
 @dataclass
 class CascadeConfig:
-    """Settings of the cascade and its training (Hydra: `_target_: cascade_torch.cascade.CascadeConfig`).
+    """Settings of the cascade and its training (Hydra: `_target_: cascade_torch.model.cascade.CascadeConfig`).
 
     Attributes:
         objective: "pose_gradient" (paper), "joint_position" or "euler".
@@ -339,7 +339,7 @@ def _build_regressor(kind: str, meta: Dict[str, Any], tensors: Dict[str, Tensor]
     if kind == "LinearStageRegressor":
         return LinearStageRegressor(tensors["weight"], tensors["bias"])
     if kind == "FlatForest":
-        from .learners.forest import FlatForest
+        from ..learners.forest import FlatForest
 
         if hasattr(FlatForest, "from_state_dict"):
             return FlatForest.from_state_dict(tensors, **meta) if meta else FlatForest.from_state_dict(tensors)
@@ -557,14 +557,10 @@ class CascadedPoseRegressor(nn.Module):
         """Write a safetensors checkpoint atomically (temporary file, then os.replace)."""
         from safetensors.torch import save_file
 
-        path = os.fspath(path)
-        tmp = f"{path}.tmp-{os.getpid()}"
-        try:
-            save_file(self.tensors(), tmp, metadata={"cascade_torch": json.dumps(self.header())})
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.remove(tmp)
+        from ..io.atomic import atomic_write
+
+        tensors, meta = self.tensors(), {"cascade_torch": json.dumps(self.header())}
+        atomic_write(path, lambda tmp: save_file(tensors, tmp, metadata=meta))
 
     @classmethod
     @torch.jit.unused

@@ -26,8 +26,8 @@ from typing import Dict, List, Optional, Sequence, Tuple, Union
 import torch
 from torch import Tensor
 
-from . import BACKGROUND
-from .skeleton import DEFAULT_LENGTHS, DEFAULT_RADII, LENGTH_NAMES, RADIUS_NAMES, Skeleton
+from .. import BACKGROUND
+from ..skeleton.definition import DEFAULT_LENGTHS, DEFAULT_RADII, LENGTH_NAMES, RADIUS_NAMES, Skeleton
 
 # --------------------------------------------------------------------------- Eq. 8
 # Each anchor joint belongs to one body part; the part's (bone length, segment
@@ -463,7 +463,7 @@ class CompactDepth:
         """
         import numpy as np
 
-        from .data.dataset import _ranges
+        from ..data.dataset import _ranges
 
         sel = np.arange(len(ds), dtype=np.int64) if rows is None else np.asarray(
             rows.numpy() if isinstance(rows, Tensor) else rows, dtype=np.int64)

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from . import BACKGROUND
+from .. import BACKGROUND
 
 log = logging.getLogger(__name__)
 
@@ -64,7 +64,7 @@ def data_spec(data: Mapping[str, Any], camera: Optional[Mapping[str, Any]], body
     d = {k: v for k, v in _container(data).items() if k not in _NOT_HASHED}
     src = d.get("source")
     if isinstance(src, dict) and src.get("kind") == "mocap" and src.get("root") is None:
-        from .data.sources import shared_data_dir
+        from ..data.sources import shared_data_dir
 
         d["source"] = {**src, "root": str(shared_data_dir().resolve())}
     return {"version": _CACHE_VERSION, "data": d, "camera": _container(camera), "body": _container(body),
@@ -127,7 +127,7 @@ class DepthDataModule:
 
     def prepare_data(self) -> None:
         """Build the dataset into the cache unless it is there (or `data.path` is given)."""
-        from .data.dataset import MANIFEST
+        from ..data.dataset import MANIFEST
 
         if self.data_cfg.get("path"):
             if not (self.path / MANIFEST).is_file():
@@ -141,7 +141,7 @@ class DepthDataModule:
                 return
             from omegaconf import OmegaConf
 
-            from .data.build import build
+            from ..data.build import build
 
             cfg = OmegaConf.create({
                 "data": {**self.data_cfg, "output": str(self.path)},
@@ -164,7 +164,7 @@ class DepthDataModule:
 
     def dataset(self, split: str):
         """The `DepthDataset` of `split` ("train", "val", "test"), opened once; None if empty."""
-        from .data.dataset import DepthDataset
+        from ..data.dataset import DepthDataset
 
         if split not in self._datasets:
             ds = DepthDataset(self.path, split=split, protocol=self.protocol)
@@ -317,13 +317,13 @@ def load_model(path: PathLike):
         FileNotFoundError: no such file.
         ValueError: not a model of this skeleton, or unreadable.
     """
-    from .cascade import CascadedPoseRegressor
+    from ..model.cascade import CascadedPoseRegressor
 
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"checkpoint {str(p)!r} does not exist")
     if _is_trainer_checkpoint(p):
-        from .config import skeleton_signature
+        from ..config.validate import skeleton_signature
         from .trainer import load_checkpoint
 
         ckpt = load_checkpoint(p)
@@ -385,8 +385,8 @@ def evaluate_model(model: Any, dataset: Any, skeleton: Any = None, batch_size: i
         `pose_metrics` keys, `group_error_cm` (group -> cm), `accuracy_curve`
         ({thresholds_cm, fraction}), `seconds`.
     """
-    from .metrics import accuracy_curve, group_errors_cm, per_frame_errors, pose_metrics
-    from .skeleton import Skeleton
+    from ..evaluation.metrics import accuracy_curve, group_errors_cm, per_frame_errors, pose_metrics
+    from ..skeleton.definition import Skeleton
 
     sk = skeleton if skeleton is not None else Skeleton.default()
     t0 = time.perf_counter()
@@ -406,8 +406,8 @@ def evaluate_model(model: Any, dataset: Any, skeleton: Any = None, batch_size: i
 
 def overlay_grid(model: Any, dataset: Any, n: int, skeleton: Any = None, cols: int = 4) -> Optional[np.ndarray]:
     """`n` evenly spaced frames of a split drawn with the predicted and true skeletons, tiled: (H, W, 3) RGB."""
-    from .metrics import per_frame_errors
-    from .skeleton import Skeleton
+    from ..evaluation.metrics import per_frame_errors
+    from ..skeleton.definition import Skeleton
 
     if dataset is None or len(dataset) == 0 or n <= 0:
         return None
@@ -438,10 +438,10 @@ class CascadeModule:
 
     def __init__(self, cascade: Any = None, learner: Any = None, eval_batch_size: int = 256,
                  thresholds_cm: Optional[Sequence[float]] = None, model: Any = None) -> None:
-        from .skeleton import Skeleton
+        from ..skeleton.definition import Skeleton
 
         if isinstance(cascade, Mapping):
-            from .cascade import CascadeConfig
+            from ..model.cascade import CascadeConfig
 
             cascade = CascadeConfig(**{k: v for k, v in cascade.items() if k != "_target_"})
         self.cfg = cascade
@@ -458,7 +458,7 @@ class CascadeModule:
         """For "fit": build the `CascadeFitter` on the datamodule's train and val splits."""
         if stage != "fit" or self.fitter is not None:
             return
-        from .cascade import CascadeFitter
+        from ..model.cascade import CascadeFitter
 
         train, val = datamodule.dataset("train"), datamodule.dataset("val")
         if train is None:
@@ -526,8 +526,8 @@ class CascadeModule:
     @staticmethod
     def model_from_state(state: Dict[str, Any]):
         """The model held in a fitter state (as saved in `last.ckpt`), without any data."""
-        from .cascade import CascadedPoseRegressor
-        from .skeleton import Skeleton
+        from ..model.cascade import CascadedPoseRegressor
+        from ..skeleton.definition import Skeleton
 
         sd = state.get("fitter", state)
         return CascadedPoseRegressor.from_parts(json.loads(sd["model_header"]), sd["model_tensors"],
@@ -535,14 +535,11 @@ class CascadeModule:
 
     def save_model(self, path: PathLike) -> None:
         """The model alone, in the cascade's safe format, written atomically."""
-        p = Path(path)
-        tmp = p.with_name(f".{p.stem}.{os.getpid()}.tmp{p.suffix}")
-        self.model.save(tmp)
-        os.replace(tmp, p)
+        self.model.save(path)
 
     @staticmethod
     def skeleton_signature() -> Dict[str, Any]:
-        from .config import skeleton_signature
+        from ..config.validate import skeleton_signature
 
         return skeleton_signature()
 
@@ -585,7 +582,7 @@ class _ReportingLearner:
         return out
 
     def fit(self, X: Tensor, Y: Tensor, seed: int = 0):
-        from .cascade import _fit_learner
+        from ..model.cascade import _fit_learner
 
         return self._reported(lambda: _fit_learner(self.learner, X, Y, seed), X, Y)
 

@@ -31,8 +31,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from . import BACKGROUND
-from .render import single_threaded_ops
+from .. import BACKGROUND
+from .raster import single_threaded_ops
 
 __all__ = ["KinectNoise", "axial_sigma", "incidence_cosine"]
 

@@ -1,0 +1,60 @@
+"""One argument layer for the `key=value` command lines (export, infer, bench)."""
+
+from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple
+
+
+class CliError(ValueError):
+    """A bad `key=value` command-line argument; the message names the key and what was expected."""
+
+
+def parse_overrides(argv: Sequence[str], spec: Mapping[str, Tuple[Callable[[str], Any], Any]],
+                    prog: str) -> Dict[str, Any]:
+    """Parse Hydra-style `key=value` arguments against a spec.
+
+    Args:
+        argv: the arguments (without the program name).
+        spec: key -> (converter, default); a default of `...` marks a required key.
+        prog: program name for messages.
+
+    Returns:
+        dict of every key of `spec`, converted.
+
+    Raises:
+        CliError: unknown key, missing required key, malformed token or value.
+    """
+    out: Dict[str, Any] = {}
+    for tok in argv:
+        if tok in ("-h", "--help"):
+            keys = " ".join(f"{k}=..." if d is ... else f"[{k}={d}]" for k, (_, d) in spec.items())
+            raise CliError(f"usage: python -m {prog} {keys}")
+        key, sep, val = tok.partition("=")
+        key = key.lstrip("+")
+        if not sep or not key:
+            raise CliError(f"{prog}: expected key=value arguments, got {tok!r}")
+        if key not in spec:
+            raise CliError(f"{prog}: unknown key {key!r}; expected one of {sorted(spec)}")
+        conv = spec[key][0]
+        try:
+            out[key] = conv(val)
+        except (TypeError, ValueError) as e:
+            raise CliError(f"{prog}: bad value {val!r} for {key}: {e}") from None
+    for key, (conv, default) in spec.items():
+        if key not in out:
+            if default is ...:
+                raise CliError(f"{prog}: missing required argument {key}=...")
+            out[key] = default
+    return out
+
+
+def as_bool(v: str) -> bool:
+    """'true'/'false' (also 1/0, yes/no) -> bool."""
+    s = str(v).strip().lower()
+    if s in ("true", "1", "yes", "on"):
+        return True
+    if s in ("false", "0", "no", "off"):
+        return False
+    raise ValueError("expected true or false")
+
+
+def optional_str(v: str) -> Optional[str]:
+    return None if v.strip().lower() in ("", "null", "none") else v

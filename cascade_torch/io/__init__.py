@@ -1,0 +1,1 @@
+"""Files on disk: atomic writes (a temporary name, then a rename) and content digests."""

@@ -1,0 +1,1 @@
+"""Deployment: compile a trained cascade into the fast runtime, export it, run and time it."""

@@ -1,0 +1,378 @@
+"""Pose estimation on recorded depth files: joints per frame, overlays, video, tracking.
+
+    python -m cascade_torch.infer model=FILE input=PATH out=DIR [tracking=false]
+        [background=FILE] [units=auto] [near=..] [far=..] [min_pixels=300]
+        [overlay=true] [video=false] [fps=30]
+
+`model` is an exported TorchScript file (`export`), or a checkpoint (then the
+runtime is built in memory). `input` is a folder, a depth file, a `.txt` list or a
+comma-separated list of 16-bit PNG (millimetres), `.npy` or `.npz` files (one frame
+or a (T, H, W) sequence each; see `depth_io`). Every frame is validated against the
+model's camera, its person is extracted (depth range + largest connected
+component, or subtraction of the empty-scene frame `background=FILE`), and the
+model runs on it. Outputs in `out`: `joints.json` (per frame: file, person flag,
+q, joints in metres, camera frame), `joints.csv` (one row per frame, x/y/z per
+joint), `overlays/NNNNNN.png` (skeleton over the colour-mapped depth) and, with
+`video=true`, `overlay.mp4`. A frame without a person gets a `"person": false`
+record. With `tracking=true` each frame starts from the previous frame's estimate
+instead of the mean-shift A-pose (re-initialised after a frame without a person
+or when the root jumps by more than `max_jump` metres). `init_model=FILE` gives the
+frames without a previous pose (a track's first frame, restarts) to another model: a
+single-frame cascade, when `model` is a tracking cascade (`model.cascade.init_pose=perturbed`).
+
+`dataset=PATH [split=test protocol=clip]` instead evaluates on a dataset's
+held-out sequences, frame by frame in clip order, with and without tracking, and
+prints the mean joint error and speed of both (the last stdout line is JSON).
+"""
+
+import csv
+import io
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .. import BACKGROUND
+from ..camera.depth_io import extract_foreground, fit_to_camera, read_depth
+from .export import META_FILE, atomic_write
+
+
+class InferError(ValueError):
+    """Bad inference arguments (missing model metadata, unusable output folder, ...)."""
+
+
+# --------------------------------------------------------------------------- model
+class Estimator:
+    """A loaded model with the metadata inference needs.
+
+    Attributes:
+        fn: `fn(depth (1, H, W), q_init or None) -> (q, joints)`.
+        start: optional estimator for frames without a starting pose (the first frame of a
+            track, restarts) when this one is a tracking cascade (`init_pose=perturbed`).
+        camera: dict with width, height, fx, fy, cx, cy, near, far.
+        joint_names, parents, dof_names: skeleton description.
+    """
+
+    def __init__(self, path: Path) -> None:
+        if not path.is_file():
+            raise InferError(f"model file {str(path)!r} does not exist")
+        meta: Dict[str, Any] = {}
+        extra = {META_FILE: ""}
+        mod = None
+        try:
+            mod = torch.jit.load(str(path), _extra_files=extra)
+            meta = json.loads(extra[META_FILE]) if extra[META_FILE] else {}
+        except RuntimeError:
+            mod = None
+        if mod is None:
+            # not TorchScript: a checkpoint (model file or trainer last.ckpt)
+            from ..training.module import load_model
+            from .export import build_module, metadata, script_module
+
+            try:
+                model = load_model(path).eval()
+            except (ValueError, KeyError, OSError, RuntimeError) as e:
+                raise InferError(f"{path} is neither an exported TorchScript file nor a checkpoint: {e}") from None
+            module = build_module(model)
+            mod = script_module(module)
+            meta = metadata(model, module, None, {})
+        if "camera" not in meta or "joint_names" not in meta:
+            raise InferError(f"{path} carries no {META_FILE} with camera and joint names (export it with "
+                             f"python -m cascade_torch.export)")
+        self.module = mod
+        self.meta = meta
+        self.camera = meta["camera"]
+        self.joint_names: List[str] = list(meta["joint_names"])
+        self.dof_names: List[str] = list(meta.get("dof_names", []))
+        self.parents: List[int] = list(meta.get("parents", []))
+        self.start: Optional["Estimator"] = None
+
+    @property
+    def shape(self) -> Tuple[int, int]:
+        return int(self.camera["height"]), int(self.camera["width"])
+
+    def set_start(self, start: "Estimator") -> None:
+        """Use `start` where there is no previous pose; it must share this model's camera."""
+        keys = ("width", "height", "fx", "fy", "cx", "cy")
+        if any(float(start.camera[k]) != float(self.camera[k]) for k in keys):
+            raise InferError(f"init_model camera {[start.camera[k] for k in keys]} differs from the model's "
+                             f"{[self.camera[k] for k in keys]}")
+        self.start = start
+
+    def __call__(self, depth: Tensor, q_init: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+        with torch.no_grad():
+            if q_init is None:
+                return self.start(depth) if self.start is not None else self.module(depth)
+            return self.module(depth, None, q_init)
+
+
+# --------------------------------------------------------------------------- drawing
+def project(joints: np.ndarray, cam: Dict[str, Any]) -> np.ndarray:
+    """(J, 3) camera-frame metres -> (J, 2) pixel coordinates (NaN behind the camera)."""
+    z = joints[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = cam["fx"] * joints[:, 0] / z + cam["cx"]
+        v = cam["fy"] * joints[:, 1] / z + cam["cy"]
+    uv = np.stack([u, v], 1)
+    uv[z <= 1e-6] = np.nan
+    return uv
+
+
+def colour_depth(depth: np.ndarray, mask: np.ndarray, raw: Optional[np.ndarray] = None) -> np.ndarray:
+    """BGR image: the person colour-mapped by depth (near = warm), the rest of the scene grey."""
+    import cv2
+
+    H, W = depth.shape
+    img = np.zeros((H, W, 3), np.uint8)
+    if raw is not None:
+        rv = (raw < BACKGROUND * 0.5) & np.isfinite(raw)
+        if rv.any():
+            g = np.clip(255 - (raw - raw[rv].min()) / max(float(np.ptp(raw[rv])), 1e-6) * 200, 40, 255)
+            g = np.where(rv, g * 0.35, 0).astype(np.uint8)
+            img[...] = g[..., None]
+    if mask.any():
+        z = depth[mask]
+        lo, hi = float(z.min()), float(z.max())
+        t = np.clip((depth - lo) / max(hi - lo, 1e-3), 0, 1)
+        cm = cv2.applyColorMap((255 * (1 - t)).astype(np.uint8), cv2.COLORMAP_JET)
+        img[mask] = cm[mask]
+    return img
+
+
+def draw_skeleton(img: np.ndarray, joints: np.ndarray, parents: Sequence[int], names: Sequence[str],
+                  cam: Dict[str, Any]) -> np.ndarray:
+    """Bones as lines (left side green, right side magenta, centre white), joints as dots."""
+    import cv2
+
+    uv = project(joints, cam)
+    out = img.copy()
+    for j, p in enumerate(parents):
+        if p < 0 or not (np.isfinite(uv[j]).all() and np.isfinite(uv[p]).all()):
+            continue
+        n = names[j]
+        col = (80, 255, 80) if n.startswith("l") and n != "lowerback" else (255, 80, 255) if n.startswith("r") \
+            and n != "root" else (255, 255, 255)
+        a = tuple(int(round(c)) for c in uv[p])
+        b = tuple(int(round(c)) for c in uv[j])
+        cv2.line(out, a, b, col, 2, cv2.LINE_AA)
+    for j in range(len(names)):
+        if np.isfinite(uv[j]).all():
+            cv2.circle(out, tuple(int(round(c)) for c in uv[j]), 3, (0, 255, 255), -1, cv2.LINE_AA)
+    return out
+
+
+def _label(img: np.ndarray, text: str) -> None:
+    import cv2
+
+    cv2.putText(img, text, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+
+
+# --------------------------------------------------------------------------- main loop
+def run_inference(model: Estimator, inputs: Sequence[Path], out: Path, tracking: bool = False,
+                  background: Optional[Path] = None, units: str = "auto", near: Optional[float] = None,
+                  far: Optional[float] = None, min_pixels: int = 300, overlay: bool = True, video: bool = False,
+                  fps: float = 30.0, max_jump: float = 0.5, reinit_every: int = 0, progress: bool = True
+                  ) -> Dict[str, Any]:
+    """Estimate poses for every frame of `inputs`; write JSON, CSV, overlays (and an MP4).
+
+    Returns:
+        summary dict: frames, frames with a person, notes, timing, output paths.
+    """
+    import cv2
+    from tqdm.auto import tqdm
+
+    H, W = model.shape
+    cam = model.camera
+    near = float(cam.get("near", 0.5)) if near is None else float(near)
+    far = float(cam.get("far", 4.5)) if far is None else float(far)
+    out.mkdir(parents=True, exist_ok=True)
+    if not os.access(out, os.W_OK):
+        raise InferError(f"output folder {out} is not writable")
+    bg = None
+    notes: List[str] = []
+    if background is not None:
+        bgf = read_depth(background, units=units)
+        bgd, note = fit_to_camera(bgf.depth, (H, W), background)
+        bg = bgd[0]
+        notes += bgf.notes + ([note] if note else [])
+    # check every file before the first estimate: a bad file fails fast, naming itself
+    frames: List[Tuple[Path, int, np.ndarray]] = []
+    for p in inputs:
+        f = read_depth(p, units=units)
+        dep, note = fit_to_camera(f.depth, (H, W), p)
+        notes += f.notes + ([note] if note else [])
+        for t in range(dep.shape[0]):
+            frames.append((p, t, dep[t]))
+    ov_dir = out / "overlays"
+    if overlay or video:
+        ov_dir.mkdir(exist_ok=True)
+    writer = None
+    vid_path = out / "overlay.mp4"
+    if video:
+        tmp_vid = out / f".overlay.{os.getpid()}.mp4"
+        writer = cv2.VideoWriter(str(tmp_vid), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (W, H))
+        if not writer.isOpened():
+            notes.append("OpenCV could not open an MP4 writer (mp4v); no video written")
+            writer = None
+    records: List[Dict[str, Any]] = []
+    # the first calls of a TorchScript module optimise its graph: keep them out of the timing
+    warm = torch.full((1, H, W), BACKGROUND)
+    warm[0, H // 4: 3 * H // 4, W // 2 - W // 14: W // 2 + W // 14] = 2.5
+    for _ in range(3):
+        q_w, _ = model(warm)
+        if tracking:
+            model(warm, q_w)
+    q_prev: Optional[Tensor] = None
+    n_tracked = 0
+    t_model = 0.0
+    n_model = 0
+    for i, (p, t, d) in enumerate(tqdm(frames, desc="infer", unit="frame", disable=not progress)):
+        fg = extract_foreground(d, near, far, background=bg, min_pixels=min_pixels, fx=float(cam["fx"]))
+        rec: Dict[str, Any] = {"index": i, "file": p.name, "frame_in_file": t, "person": bool(fg.person),
+                               "n_pixels": fg.n_pixels}
+        J = None
+        if fg.person:
+            x = torch.from_numpy(fg.depth).unsqueeze(0)
+            t0 = time.perf_counter()
+            if tracking and reinit_every > 0 and n_tracked >= reinit_every:
+                q_prev, n_tracked = None, 0
+            q, Jt = model(x, q_prev if tracking else None)
+            n_tracked = n_tracked + 1 if (tracking and q_prev is not None) else 0
+            if tracking and q_prev is not None and float((q[0, :3] - q_prev[0, :3]).norm()) > max_jump:
+                q, Jt = model(x, None)  # the track was lost: start again from the A-pose
+                rec["reinitialised"] = True
+            t_model += time.perf_counter() - t0
+            n_model += 1
+            q_prev = q
+            J = Jt[0].numpy().astype(np.float64)
+            rec["q"] = [round(float(v), 6) for v in q[0].tolist()]
+            rec["joints"] = [[round(float(c), 5) for c in row] for row in J.tolist()]
+        else:
+            q_prev = None
+        records.append(rec)
+        if overlay or writer is not None:
+            img = colour_depth(fg.depth, fg.mask, d)
+            if J is not None:
+                img = draw_skeleton(img, J, model.parents, model.joint_names, cam)
+                _label(img, f"{i:06d} {p.name}")
+            else:
+                _label(img, f"{i:06d} {p.name}: no person")
+            if overlay:
+                ok, buf = cv2.imencode(".png", img)
+                if ok:
+                    atomic_write(ov_dir / f"{i:06d}.png", lambda tmp, b=buf: Path(tmp).write_bytes(b.tobytes()))
+            if writer is not None:
+                writer.write(img)
+    if writer is not None:
+        writer.release()
+        os.replace(tmp_vid, vid_path)
+    doc = {"model": model.meta.get("checkpoint", {}), "camera": cam, "joint_names": model.joint_names,
+           "dof_names": model.dof_names, "units": "metres, camera frame (x right, y down, z forward)",
+           "tracking": tracking, "notes": notes, "frames": records}
+    atomic_write(out / "joints.json", lambda tmp: Path(tmp).write_text(json.dumps(doc, indent=1)))
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["index", "file", "frame_in_file", "person"] + [f"{n}_{c}" for n in model.joint_names for c in "xyz"])
+    for r in records:
+        vals = [f"{c:.5f}" for row in r["joints"] for c in row] if r["person"] else [""] * (3 * len(model.joint_names))
+        w.writerow([r["index"], r["file"], r["frame_in_file"], int(r["person"])] + vals)
+    atomic_write(out / "joints.csv", lambda tmp: Path(tmp).write_text(buf.getvalue()))
+    summary = {"frames": len(records), "with_person": sum(r["person"] for r in records),
+               "ms_per_estimate": 1e3 * t_model / max(n_model, 1), "tracking": tracking, "notes": notes,
+               "json": str(out / "joints.json"), "csv": str(out / "joints.csv"),
+               "overlays": str(ov_dir) if overlay else None,
+               "video": str(vid_path) if (video and vid_path.exists()) else None}
+    return summary
+
+
+# --------------------------------------------------------------------------- tracking evaluation
+def evaluate_tracking(model: Estimator, dataset: Path, split: str = "test", protocol: str = "clip",
+                      max_frames: int = 2000, max_jump: float = 0.5, reinit_every: Sequence[int] = (0, 10),
+                      progress: bool = True, resequence: bool = True) -> Dict[str, Any]:
+    """Mean joint error and speed with and without tracking on a dataset's held-out clips.
+
+    Frames are visited sequence by sequence (a clip's view) in frame order, one at a time
+    (as from a sensor).
+    Without tracking every frame starts from the mean-shift A-pose. With tracking a
+    frame starts from the previous frame's estimate; the first frame of a sequence, a frame
+    after a root jump of more than `max_jump` metres and (for `reinit_every` = n > 0)
+    every n-th frame start from the A-pose again. One tracking run per entry of
+    `reinit_every`.
+
+    The dataset tools give every frame its own body and placement, so a clip's frames in
+    order are not a camera sequence. With `resequence` (the default) each sequence is
+    rendered again with the body, root position and heading of its first frame and the
+    joint angles (and root pitch and roll) of every frame: the person moves as in the
+    capture, in place.
+    """
+    from tqdm.auto import tqdm
+
+    from ..data.dataset import DepthDataset
+
+    ds = DepthDataset(dataset, split=split, protocol=protocol)
+    # one sequence per (clip, view): every view of a clip has its own body and placement
+    clips, views, frs = ds.clips.numpy(), ds.views.numpy(), ds.frames.numpy()
+    order = np.lexsort((frs, views, clips))[:max_frames]
+    seq = clips.astype(np.int64) * (int(views.max()) + 1 if len(views) else 1) + views
+    res: Dict[str, Any] = {"split": split, "protocol": protocol, "n_frames": int(order.shape[0]),
+                           "n_clips": int(np.unique(clips[order]).shape[0]),
+                           "n_sequences": int(np.unique(seq[order]).shape[0]), "max_jump_m": max_jump}
+    if resequence:
+        # every frame takes its sequence's first body, root position and heading (the DOF
+        # `place` sets); pitch, roll and joint angles stay the frame's. Computed once; the
+        # depth is rendered per batch (holding every image would take ~0.9 MB a frame).
+        from ..render.raster import render
+        from ..skeleton.definition import Skeleton
+
+        first: Dict[int, int] = {}
+        for i in order:
+            first.setdefault(int(seq[i]), int(i))
+        f0 = torch.as_tensor([first[int(seq[i])] for i in order])
+        qs = ds.q
+        q_all = qs[torch.as_tensor(order)]
+        q_all[:, 0:3], q_all[:, 4] = qs[f0, 0:3], qs[f0, 4]
+        bones_all = ds.bones[f0]
+        joints_all = Skeleton.default().joints(q_all.double(), bones_all.double()).float()
+
+    def batch(k: int) -> Dict[str, Tensor]:
+        """Frames `order[k: k + 64]`."""
+        if not resequence:
+            return ds.batch(order[k: k + 64])
+        q, bones = q_all[k: k + 64], bones_all[k: k + 64]
+        return {"depth": render(q, bones, ds.camera)[0], "q": q, "bones": bones, "joints": joints_all[k: k + 64]}
+
+    res["resequenced"] = bool(resequence)
+    modes = [("single_frame", -1)] + [(f"tracking_reinit_{n}" if n > 0 else "tracking", int(n)) for n in reinit_every]
+    for name, every in modes:
+        errs: List[float] = []
+        t_total = 0.0
+        q_prev: Optional[Tensor] = None
+        prev_seq, n_tracked, n_reinit = -1, 0, 0
+        for k in tqdm(range(0, order.shape[0], 64), desc=name, disable=not progress):
+            b = batch(k)
+            for i in range(b["depth"].shape[0]):
+                c = int(seq[order[k + i]])
+                if c != prev_seq or every < 0 or (every > 0 and n_tracked >= every):
+                    q_prev, prev_seq, n_tracked = None, c, 0
+                x = b["depth"][i: i + 1]
+                t0 = time.perf_counter()
+                q, J = model(x, q_prev)
+                if q_prev is not None and float((q[0, :3] - q_prev[0, :3]).norm()) > max_jump:
+                    q, J = model(x, None)
+                    n_reinit += 1
+                    n_tracked = 0
+                elif q_prev is not None:
+                    n_tracked += 1
+                t_total += time.perf_counter() - t0
+                q_prev = q
+                errs.append(float((J[0].double() - b["joints"][i].double()).norm(dim=-1).mean()) * 100.0)
+        e = np.asarray(errs)
+        res[name] = {"mean_joint_error_cm": float(e.mean()), "median_joint_error_cm": float(np.median(e)),
+                     "frac_under_4cm": float((e < 4).mean()), "frac_under_6cm": float((e < 6).mean()),
+                     "fps": len(errs) / max(t_total, 1e-9), "jump_reinits": n_reinit}
+    return res

@@ -1,0 +1,1 @@
+"""Models and inputs built for tests and benchmarks (no training data needed)."""

@@ -1,0 +1,1 @@
+"""Stage-wise training: the LightningModule-like `CascadeModule`, its data module, the trainer."""
