@@ -115,7 +115,7 @@ def test_missing_data_folders_are_refused(tmp_path):
 
 
 def test_trainer_checkpoint_of_another_skeleton_is_refused(tmp_path):
-    from cascade_torch.training.trainer import CHECKPOINT_FORMAT
+    from cascade_torch.io.checkpoint import CHECKPOINT_FORMAT
 
     sig = skeleton_signature()
     sig["dof_names"] = sig["dof_names"][:-1]
@@ -163,3 +163,22 @@ def test_unresolvable_config_names_the_key(tmp_path):
     cfg.learner.n_trees = "${does_not_exist}"
     with pytest.raises(ConfigError, match="n_trees"):
         validate_train_config(cfg)
+
+
+def test_configs_of_runs_made_before_the_folders_name_todays_classes():
+    from hydra.utils import instantiate
+
+    from cascade_torch.config import LEGACY_TARGETS, migrate_targets
+
+    old = OmegaConf.create({"camera": {"_target_": "cascade_torch.camera.Camera", "width": 64, "height": 53,
+                                       "fx": 45.7, "fy": 45.7, "cx": 31.5, "cy": 26.0},
+                            "body": {"_target_": "cascade_torch.body.BodySampler", "seed": 0},
+                            "trainer": {"callbacks": [{"_target_": "cascade_torch.trainer.ProgressBar"}]}})
+    new = migrate_targets(old)
+    assert new.body._target_ == "cascade_torch.skeleton.body.BodySampler"
+    assert new.trainer.callbacks[0]._target_ == "cascade_torch.training.callbacks.ProgressBar"
+    assert type(instantiate(new.camera)).__name__ == "Camera"
+    assert type(instantiate(new.body)).__name__ == "BodySampler"
+    for target in LEGACY_TARGETS.values():  # every new path resolves
+        module, _, name = target.rpartition(".")
+        assert hasattr(__import__(module, fromlist=[name]), name), target

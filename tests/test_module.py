@@ -1,24 +1,15 @@
 """DepthDataModule (build / reuse / given folder) and CascadeModule (stages, state, evaluation, drawing)."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from cascade_torch.training.module import (
-    CascadeModule,
-    DepthDataModule,
-    data_spec,
-    draw_pose_overlay,
-    evaluate_model,
-    load_model,
-    normalise_stage_logs,
-    overlay_grid,
-    spec_hash,
-    thresholds_from,
-    tile_images,
-)
+from cascade_torch.evaluation.draw import draw_pose_overlay, tile_images
+from cascade_torch.evaluation.scoring import evaluate_model, overlay_grid, thresholds_from
+from cascade_torch.training.datamodule import DepthDataModule, data_spec, spec_hash
+from cascade_torch.training.loading import load_model
+from cascade_torch.training.module import CascadeModule, normalise_stage_logs
 
 # 64 x 53 pixels: the Kinect v2 field of view at 1/8 of its resolution.
 CAMERA = {"_target_": "cascade_torch.camera.pinhole.Camera", "width": 64, "height": 53, "fx": 45.6875, "fy": 45.6875,
@@ -150,7 +141,6 @@ def test_load_model_reads_trainer_checkpoints(dm, tmp_path):
 
 
 def test_overlay_draws_both_skeletons(dm):
-    from cascade_torch.camera.pinhole import Camera
     from cascade_torch.skeleton.definition import Skeleton
 
     ds = dm.dataset("val")
@@ -186,8 +176,8 @@ def test_normalise_stage_logs_and_thresholds():
 
 
 def test_reporting_learner_forwards_out_of_bag_fits():
-    from cascade_torch.model.cascade import LinearLearner
     from cascade_torch.learners.forest import ForestLearner
+    from cascade_torch.model.cascade import LinearLearner
     from cascade_torch.training.module import _ReportingLearner
 
     seen = []

@@ -14,9 +14,12 @@ import pytest
 import torch
 from torch import Tensor, nn
 
-from cascade_torch.model.cascade import CascadeConfig, LinearLearner
+from cascade_torch.evaluation.scoring import evaluate_model
 from cascade_torch.learners.forest import ForestLearner
-from cascade_torch.training.module import CascadeModule, DepthDataModule, evaluate_model, load_model
+from cascade_torch.model.cascade import CascadeConfig, LinearLearner
+from cascade_torch.training.datamodule import DepthDataModule
+from cascade_torch.training.loading import load_model
+from cascade_torch.training.module import CascadeModule
 from cascade_torch.training.trainer import Trainer
 
 CAMERA = {"_target_": "cascade_torch.camera.pinhole.Camera", "width": 64, "height": 53, "fx": 45.6875, "fy": 45.6875,
@@ -173,10 +176,11 @@ def test_exact_mean_is_independent_of_order_and_threads():
 
 
 def test_train_gives_the_caller_its_thread_count_back(tmp_path):
+    from pathlib import Path
+
     from hydra import compose, initialize_config_dir
 
     from cascade_torch.training.train import train
-    from pathlib import Path
 
     conf = str(Path(__file__).resolve().parents[1] / "conf")
     with initialize_config_dir(config_dir=conf, version_base="1.3"):

@@ -13,18 +13,10 @@ import pytest
 import torch
 
 from cascade_torch.io.atomic import atomic_write_bytes
-from cascade_torch.training.trainer import (
-    CHECKPOINT_FORMAT,
-    Callback,
-    CheckpointError,
-    EarlyStopping,
-    ModelCheckpoint,
-    ProgressBar,
-    TensorBoardLogger,
-    Trainer,
-    flatten_logs,
-    load_checkpoint,
-)
+from cascade_torch.io.checkpoint import CHECKPOINT_FORMAT, CheckpointError, load_checkpoint
+from cascade_torch.training.callbacks import Callback, EarlyStopping, ModelCheckpoint, ProgressBar
+from cascade_torch.training.loggers import TensorBoardLogger, flatten_logs
+from cascade_torch.training.trainer import Trainer
 
 
 class FakeData:

@@ -3,9 +3,9 @@
     python tools/preview_dataset.py DATASET OUT.png [--n 16] [--split all] [--protocol clip]
                                     [--scale 0.5] [--seed 0] [--labels]
 
-Each tile is one frame: depth colour-mapped (cv2.applyColorMap) over its own
-foreground range, 1st to 99th percentile (near = red, far = blue; background
-black), or with `--labels` the body-part labels; the ground-truth joints are
+Each tile is one frame: depth colour-mapped over its own foreground range, 1st
+to 99th percentile (near = red, far = blue; background black; the package's
+`evaluation.draw`), or with `--labels` the body-part labels; the ground-truth joints are
 projected with the dataset's camera and joined to their parents
 (`Skeleton.parents`): the body's left side in green, right in magenta, centre in
 white. The caption gives the clip id, frame and depth range. Frames are drawn at
@@ -25,40 +25,25 @@ import torch
 
 from cascade_torch import BACKGROUND
 from cascade_torch.data import DepthDataset
+from cascade_torch.evaluation.draw import JOINT_RGB, colour_depth, draw_skeleton, side_colours, to_bgr, write_caption
 from cascade_torch.skeleton.definition import Skeleton
 
 
 def _tile(depth: np.ndarray, labels: np.ndarray, uv: np.ndarray, parents: list, names: list,
           caption: str, show_labels: bool) -> np.ndarray:
+    """One RGB tile: depth (or part labels) with the true skeleton and a caption."""
     fg = depth < BACKGROUND
-    img = np.zeros(depth.shape + (3,), np.uint8)
-    lo = hi = 0.0
     if show_labels:
-        rng = np.random.default_rng(3)
-        lut = rng.integers(60, 256, size=(256, 3)).astype(np.uint8)
+        lut = np.random.default_rng(3).integers(60, 256, size=(256, 3)).astype(np.uint8)
         lut[0] = 0
         img = lut[labels]
-    elif fg.any():
-        # Percentiles, so that a few flying pixels (sensor noise) do not flatten the colours.
-        lo, hi = (float(v) for v in np.percentile(depth[fg], [1.0, 99.0]))
-        norm = np.zeros(depth.shape, np.uint8)
-        norm[fg] = np.clip(255.0 * (depth[fg] - lo) / max(hi - lo, 1e-6), 0, 255).astype(np.uint8)
-        img = cv2.applyColorMap(255 - norm, cv2.COLORMAP_JET)
-        img[~fg] = 0
-    for j, p in enumerate(parents):
-        if p < 0:
-            continue
-        n = names[j]
-        col = (80, 255, 80) if n.startswith("l") else (255, 80, 255) if n.startswith("r") and n != "root" else (255, 255, 255)
-        a = tuple(int(round(x)) for x in uv[j])
-        b = tuple(int(round(x)) for x in uv[p])
-        cv2.line(img, a, b, col, 2, cv2.LINE_AA)
-    for j in range(len(parents)):
-        cv2.circle(img, tuple(int(round(x)) for x in uv[j]), 3, (0, 255, 255), -1, cv2.LINE_AA)
-    cv2.putText(img, caption, (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+    else:
+        img = colour_depth(depth, fg)
+    draw_skeleton(img, uv, parents, side_colours(names), joint_colour=JOINT_RGB)
+    write_caption(img, caption)
     if not show_labels and fg.any():
-        cv2.putText(img, f"{lo:.2f}-{hi:.2f} m", (4, 34), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1,
-                    cv2.LINE_AA)
+        lo, hi = (float(v) for v in np.percentile(depth[fg], [1.0, 99.0]))
+        write_caption(img, f"{lo:.2f}-{hi:.2f} m", line=1)
     return img
 
 
@@ -90,6 +75,7 @@ def preview(dataset: str, out: str, n: int = 16, split: str = "all", protocol: s
         r, c = divmod(i, cols)
         mosaic[r * (h + 2): r * (h + 2) + h, c * (w + 2): c * (w + 2) + w] = t
     Path(out).parent.mkdir(parents=True, exist_ok=True)
+    mosaic = to_bgr(mosaic)
     if not cv2.imwrite(str(out), mosaic):
         raise OSError(f"could not write {out}")
     return mosaic

@@ -26,6 +26,7 @@ from typing import List, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from .. import BACKGROUND
+from ..io.atomic import PathLike
 
 __all__ = ["DepthFileError", "DepthFrames", "Foreground", "list_inputs", "read_depth", "check_shape",
            "fit_to_camera", "extract_foreground", "DEPTH_SUFFIXES"]
@@ -38,7 +39,6 @@ _PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 _METRES_MAX = 15.0
 _MM_MIN = 100.0
 
-PathLike = Union[str, os.PathLike]
 
 
 class DepthFileError(ValueError):

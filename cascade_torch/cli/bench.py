@@ -79,7 +79,7 @@ def run(args: Dict[str, Any]) -> Dict[str, Any]:
             if args["save_synthetic"]:
                 model.save(args["save_synthetic"])
         else:
-            from ..training.module import load_model
+            from ..training.loading import load_model
 
             model = load_model(Path(args["checkpoint"])).eval()
         frames = sample_frames(model.camera_dict, args["frames"])

@@ -8,8 +8,9 @@ from typing import Optional, Sequence
 import torch
 
 from ..camera.depth_io import DepthFileError, list_inputs
+from ..evaluation.tracking import evaluate_tracking
 from ..runtime.export import ExportError
-from ..runtime.infer import Estimator, InferError, evaluate_tracking, run_inference
+from ..runtime.infer import Estimator, InferError, run_inference
 from .args import CliError, as_bool, optional_str, parse_overrides
 
 SPEC = {

@@ -287,7 +287,7 @@ def check_trainer_checkpoint(path: Any, key: str) -> Dict[str, Any]:
     Returns:
         the checkpoint dict.
     """
-    from ..training.trainer import CheckpointError, load_checkpoint
+    from ..io.checkpoint import CheckpointError, load_checkpoint
 
     try:
         ckpt = load_checkpoint(path)
@@ -301,7 +301,7 @@ def check_trainer_checkpoint(path: Any, key: str) -> Dict[str, Any]:
 
 def check_model_file(path: Any, key: str = "checkpoint") -> Any:
     """A model file or trainer checkpoint that loads and belongs to our skeleton; returns the model."""
-    from ..training.module import load_model
+    from ..training.loading import load_model
 
     p = Path(str(path))
     if not p.is_file():

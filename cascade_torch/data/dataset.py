@@ -43,6 +43,7 @@ import torch
 from torch import Tensor
 
 from .. import BACKGROUND
+from ..io.atomic import PathLike
 
 __all__ = [
     "DatasetError",
@@ -66,7 +67,6 @@ SPLITS = ("train", "val", "test")
 PROTOCOLS = ("clip", "random_frame")
 MAX_MM = 65535
 
-PathLike = Union[str, "os.PathLike[str]"]
 
 
 class DatasetError(ValueError):

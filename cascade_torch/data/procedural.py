@@ -36,7 +36,7 @@ from torch import Tensor
 
 from ..skeleton.body import PART_NAMES, BodyModel
 from ..skeleton.definition import Skeleton
-from .sources import Clip, ClipSource
+from .clips import Clip, ClipSource
 
 __all__ = ["FPS", "FOOT_PARTS", "ProceduralSource", "body_bounds", "generate_clip"]
 

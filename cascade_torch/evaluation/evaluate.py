@@ -24,6 +24,8 @@ from typing import Any, Dict, List, Optional, Tuple
 
 from omegaconf import DictConfig, OmegaConf
 
+from ..config import migrate_targets
+
 log = logging.getLogger("cascade_torch.evaluate")
 
 _SECTIONS = ("data", "camera", "body")
@@ -42,16 +44,16 @@ def find_run_config(checkpoint: Path) -> Tuple[Optional[DictConfig], Optional[st
         for f in (d / "run_config.yaml", d / ".hydra" / "config.yaml"):
             if f.is_file():
                 try:
-                    return OmegaConf.load(f), str(f)
+                    return migrate_targets(OmegaConf.load(f)), str(f)
                 except Exception:  # noqa: BLE001 - an unreadable file is as good as none
                     log.warning("cannot read %s; ignoring it", f)
     if checkpoint.suffix == ".ckpt":
-        from ..training.trainer import load_checkpoint
+        from ..io.checkpoint import load_checkpoint
 
         try:
             text = load_checkpoint(checkpoint).get("config")
             if text:
-                return OmegaConf.create(text), f"{checkpoint} (stored config)"
+                return migrate_targets(OmegaConf.create(text)), f"{checkpoint} (stored config)"
         except ValueError:
             pass
     return None, None
@@ -119,9 +121,10 @@ def evaluate(cfg: DictConfig, overrides: Optional[List[str]] = None) -> Dict[str
     import torch
 
     from ..config.validate import ConfigError, check_data, validate_evaluate_config
-    from ..training.module import DepthDataModule, evaluate_model, overlay_grid, thresholds_from
-    from ..training.train import per_joint_table, torch_threads
     from ..io.atomic import atomic_write_bytes
+    from ..training.datamodule import DepthDataModule
+    from ..training.train import per_joint_table, torch_threads
+    from .scoring import evaluate_model, overlay_grid, thresholds_from
 
     t0 = time.perf_counter()
     model = validate_evaluate_config(cfg)  # loads the model; refuses another skeleton, naming `checkpoint`

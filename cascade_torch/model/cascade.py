@@ -47,21 +47,40 @@ import torch
 from torch import Tensor, nn
 
 from .. import __version__
-from .features import (FEATURE_MODES, CompactDepth, DepthSource, FeatureSpec, _intrinsics, compute_features,
-                       features_from_image, probe_matrix, sample_features, source_len, source_select)
-from .init import (DEFAULT_ROOT, fit_root_offset, foreground_points, mean_shift, pose_from_mode, root_mode)
 from ..evaluation.metrics import exact_mean, group_errors_cm
-from .objectives import (FEATURE_FRAMES, GN_PRIORS, OBJECTIVES, PRECONDITIONERS, TARGETS, Objective, line_search,
-                         make_objective, root_feature_frames, root_frame_from_joints, step_loss)
+from ..io.checkpoint import CheckpointError
 from ..skeleton.definition import Skeleton
+from .features import (
+    FEATURE_MODES,
+    CompactDepth,
+    DepthSource,
+    FeatureSpec,
+    _intrinsics,
+    compute_features,
+    features_from_image,
+    probe_matrix,
+    sample_features,
+    source_len,
+    source_select,
+)
+from .init import DEFAULT_ROOT, fit_root_offset, foreground_points, mean_shift, pose_from_mode, root_mode
+from .objectives import (
+    FEATURE_FRAMES,
+    GN_PRIORS,
+    OBJECTIVES,
+    PRECONDITIONERS,
+    TARGETS,
+    Objective,
+    line_search,
+    make_objective,
+    root_feature_frames,
+    root_frame_from_joints,
+    step_loss,
+)
 
 FORMAT = "cascade_torch.cascade"
 FORMAT_VERSION = 1
 LIMB_GROUPS: Tuple[str, ...] = ("left_arm", "right_arm", "left_leg", "right_leg")
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be loaded here (wrong format, other skeleton, bad tensors)."""
 
 
 # ------------------------------------------------------------------------- config

@@ -172,9 +172,6 @@ def measure(name: str, fn: Callable[[Tensor], Any], frames: Tensor, batch_size: 
     return out
 
 
-# --------------------------------------------------------------------------- synthetic models
-
-
 # --------------------------------------------------------------------------- profile
 def profile_stages(module: torch.nn.Module, frames: Tensor, repeats: int = 30, batch: int = 1) -> List[Dict[str, Any]]:
     """Time the parts of a scripted (not frozen) `FastCascade` on `batch` frames, one thread.

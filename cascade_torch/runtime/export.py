@@ -44,9 +44,6 @@ class ExportError(ValueError):
     """The export cannot be done as asked (bad arguments, unsupported model, failed parity check)."""
 
 
-# --------------------------------------------------------------------------- CLI helpers
-
-
 # --------------------------------------------------------------------------- inputs
 def sample_frames(camera: Mapping[str, Any], n: int = 6, seed: int = 0) -> Tensor:
     """Realistic test inputs: rendered bodies in varied poses plus the blob of the checks.
@@ -193,7 +190,7 @@ def export(checkpoint: Path, out: Path, fmt: str = "torchscript", check: bool = 
            freeze: bool = True, small_batch: int = 8, fuse: bool = True, log: Callable[[str], None] = print
            ) -> Dict[str, Any]:
     """Export `checkpoint` (a model file or trainer `last.ckpt`) to `out`; returns the metadata."""
-    from ..training.module import load_model
+    from ..training.loading import load_model
 
     if fmt not in ("torchscript", "aoti", "both"):
         raise ExportError(f"format must be torchscript, aoti or both, got {fmt!r}")

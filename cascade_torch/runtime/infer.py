@@ -39,7 +39,10 @@ from torch import Tensor
 
 from .. import BACKGROUND
 from ..camera.depth_io import extract_foreground, fit_to_camera, read_depth
-from .export import META_FILE, atomic_write
+from ..evaluation.draw import (JOINT_RGB, colour_depth, draw_skeleton, project_joints, side_colours, to_bgr,
+                               write_caption)
+from ..io.atomic import atomic_write
+from .export import META_FILE
 
 
 class InferError(ValueError):
@@ -71,7 +74,7 @@ class Estimator:
             mod = None
         if mod is None:
             # not TorchScript: a checkpoint (model file or trainer last.ckpt)
-            from ..training.module import load_model
+            from ..training.loading import load_model
             from .export import build_module, metadata, script_module
 
             try:
@@ -109,67 +112,6 @@ class Estimator:
             if q_init is None:
                 return self.start(depth) if self.start is not None else self.module(depth)
             return self.module(depth, None, q_init)
-
-
-# --------------------------------------------------------------------------- drawing
-def project(joints: np.ndarray, cam: Dict[str, Any]) -> np.ndarray:
-    """(J, 3) camera-frame metres -> (J, 2) pixel coordinates (NaN behind the camera)."""
-    z = joints[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = cam["fx"] * joints[:, 0] / z + cam["cx"]
-        v = cam["fy"] * joints[:, 1] / z + cam["cy"]
-    uv = np.stack([u, v], 1)
-    uv[z <= 1e-6] = np.nan
-    return uv
-
-
-def colour_depth(depth: np.ndarray, mask: np.ndarray, raw: Optional[np.ndarray] = None) -> np.ndarray:
-    """BGR image: the person colour-mapped by depth (near = warm), the rest of the scene grey."""
-    import cv2
-
-    H, W = depth.shape
-    img = np.zeros((H, W, 3), np.uint8)
-    if raw is not None:
-        rv = (raw < BACKGROUND * 0.5) & np.isfinite(raw)
-        if rv.any():
-            g = np.clip(255 - (raw - raw[rv].min()) / max(float(np.ptp(raw[rv])), 1e-6) * 200, 40, 255)
-            g = np.where(rv, g * 0.35, 0).astype(np.uint8)
-            img[...] = g[..., None]
-    if mask.any():
-        z = depth[mask]
-        lo, hi = float(z.min()), float(z.max())
-        t = np.clip((depth - lo) / max(hi - lo, 1e-3), 0, 1)
-        cm = cv2.applyColorMap((255 * (1 - t)).astype(np.uint8), cv2.COLORMAP_JET)
-        img[mask] = cm[mask]
-    return img
-
-
-def draw_skeleton(img: np.ndarray, joints: np.ndarray, parents: Sequence[int], names: Sequence[str],
-                  cam: Dict[str, Any]) -> np.ndarray:
-    """Bones as lines (left side green, right side magenta, centre white), joints as dots."""
-    import cv2
-
-    uv = project(joints, cam)
-    out = img.copy()
-    for j, p in enumerate(parents):
-        if p < 0 or not (np.isfinite(uv[j]).all() and np.isfinite(uv[p]).all()):
-            continue
-        n = names[j]
-        col = (80, 255, 80) if n.startswith("l") and n != "lowerback" else (255, 80, 255) if n.startswith("r") \
-            and n != "root" else (255, 255, 255)
-        a = tuple(int(round(c)) for c in uv[p])
-        b = tuple(int(round(c)) for c in uv[j])
-        cv2.line(out, a, b, col, 2, cv2.LINE_AA)
-    for j in range(len(names)):
-        if np.isfinite(uv[j]).all():
-            cv2.circle(out, tuple(int(round(c)) for c in uv[j]), 3, (0, 255, 255), -1, cv2.LINE_AA)
-    return out
-
-
-def _label(img: np.ndarray, text: str) -> None:
-    import cv2
-
-    cv2.putText(img, text, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
 
 
 # --------------------------------------------------------------------------- main loop
@@ -256,12 +198,14 @@ def run_inference(model: Estimator, inputs: Sequence[Path], out: Path, tracking:
             q_prev = None
         records.append(rec)
         if overlay or writer is not None:
-            img = colour_depth(fg.depth, fg.mask, d)
+            img = colour_depth(fg.depth, fg.mask, scene=d)
             if J is not None:
-                img = draw_skeleton(img, J, model.parents, model.joint_names, cam)
-                _label(img, f"{i:06d} {p.name}")
+                uv = project_joints(J, float(cam["fx"]), float(cam["fy"]), float(cam["cx"]), float(cam["cy"]))
+                draw_skeleton(img, uv, model.parents, side_colours(model.joint_names), joint_colour=JOINT_RGB)
+                write_caption(img, f"{i:06d} {p.name}", scale=0.5)
             else:
-                _label(img, f"{i:06d} {p.name}: no person")
+                write_caption(img, f"{i:06d} {p.name}: no person", scale=0.5)
+            img = to_bgr(img)
             if overlay:
                 ok, buf = cv2.imencode(".png", img)
                 if ok:
@@ -288,91 +232,3 @@ def run_inference(model: Estimator, inputs: Sequence[Path], out: Path, tracking:
                "overlays": str(ov_dir) if overlay else None,
                "video": str(vid_path) if (video and vid_path.exists()) else None}
     return summary
-
-
-# --------------------------------------------------------------------------- tracking evaluation
-def evaluate_tracking(model: Estimator, dataset: Path, split: str = "test", protocol: str = "clip",
-                      max_frames: int = 2000, max_jump: float = 0.5, reinit_every: Sequence[int] = (0, 10),
-                      progress: bool = True, resequence: bool = True) -> Dict[str, Any]:
-    """Mean joint error and speed with and without tracking on a dataset's held-out clips.
-
-    Frames are visited sequence by sequence (a clip's view) in frame order, one at a time
-    (as from a sensor).
-    Without tracking every frame starts from the mean-shift A-pose. With tracking a
-    frame starts from the previous frame's estimate; the first frame of a sequence, a frame
-    after a root jump of more than `max_jump` metres and (for `reinit_every` = n > 0)
-    every n-th frame start from the A-pose again. One tracking run per entry of
-    `reinit_every`.
-
-    The dataset tools give every frame its own body and placement, so a clip's frames in
-    order are not a camera sequence. With `resequence` (the default) each sequence is
-    rendered again with the body, root position and heading of its first frame and the
-    joint angles (and root pitch and roll) of every frame: the person moves as in the
-    capture, in place.
-    """
-    from tqdm.auto import tqdm
-
-    from ..data.dataset import DepthDataset
-
-    ds = DepthDataset(dataset, split=split, protocol=protocol)
-    # one sequence per (clip, view): every view of a clip has its own body and placement
-    clips, views, frs = ds.clips.numpy(), ds.views.numpy(), ds.frames.numpy()
-    order = np.lexsort((frs, views, clips))[:max_frames]
-    seq = clips.astype(np.int64) * (int(views.max()) + 1 if len(views) else 1) + views
-    res: Dict[str, Any] = {"split": split, "protocol": protocol, "n_frames": int(order.shape[0]),
-                           "n_clips": int(np.unique(clips[order]).shape[0]),
-                           "n_sequences": int(np.unique(seq[order]).shape[0]), "max_jump_m": max_jump}
-    if resequence:
-        # every frame takes its sequence's first body, root position and heading (the DOF
-        # `place` sets); pitch, roll and joint angles stay the frame's. Computed once; the
-        # depth is rendered per batch (holding every image would take ~0.9 MB a frame).
-        from ..render.raster import render
-        from ..skeleton.definition import Skeleton
-
-        first: Dict[int, int] = {}
-        for i in order:
-            first.setdefault(int(seq[i]), int(i))
-        f0 = torch.as_tensor([first[int(seq[i])] for i in order])
-        qs = ds.q
-        q_all = qs[torch.as_tensor(order)]
-        q_all[:, 0:3], q_all[:, 4] = qs[f0, 0:3], qs[f0, 4]
-        bones_all = ds.bones[f0]
-        joints_all = Skeleton.default().joints(q_all.double(), bones_all.double()).float()
-
-    def batch(k: int) -> Dict[str, Tensor]:
-        """Frames `order[k: k + 64]`."""
-        if not resequence:
-            return ds.batch(order[k: k + 64])
-        q, bones = q_all[k: k + 64], bones_all[k: k + 64]
-        return {"depth": render(q, bones, ds.camera)[0], "q": q, "bones": bones, "joints": joints_all[k: k + 64]}
-
-    res["resequenced"] = bool(resequence)
-    modes = [("single_frame", -1)] + [(f"tracking_reinit_{n}" if n > 0 else "tracking", int(n)) for n in reinit_every]
-    for name, every in modes:
-        errs: List[float] = []
-        t_total = 0.0
-        q_prev: Optional[Tensor] = None
-        prev_seq, n_tracked, n_reinit = -1, 0, 0
-        for k in tqdm(range(0, order.shape[0], 64), desc=name, disable=not progress):
-            b = batch(k)
-            for i in range(b["depth"].shape[0]):
-                c = int(seq[order[k + i]])
-                if c != prev_seq or every < 0 or (every > 0 and n_tracked >= every):
-                    q_prev, prev_seq, n_tracked = None, c, 0
-                x = b["depth"][i: i + 1]
-                t0 = time.perf_counter()
-                q, J = model(x, q_prev)
-                if q_prev is not None and float((q[0, :3] - q_prev[0, :3]).norm()) > max_jump:
-                    q, J = model(x, None)
-                    n_reinit += 1
-                    n_tracked = 0
-                elif q_prev is not None:
-                    n_tracked += 1
-                t_total += time.perf_counter() - t0
-                q_prev = q
-                errs.append(float((J[0].double() - b["joints"][i].double()).norm(dim=-1).mean()) * 100.0)
-        e = np.asarray(errs)
-        res[name] = {"mean_joint_error_cm": float(e.mean()), "median_joint_error_cm": float(np.median(e)),
-                     "frac_under_4cm": float((e < 4).mean()), "frac_under_6cm": float((e < 6).mean()),
-                     "fps": len(errs) / max(t_total, 1e-9), "jump_reinits": n_reinit}
-    return res

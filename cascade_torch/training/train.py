@@ -161,7 +161,9 @@ def _fit_and_test(cfg: DictConfig, ckpt_path: Optional[Path], out_dir: Path, t_s
     """The body of `train` once the config is checked: data, fit, validate, test, files."""
     from hydra.utils import instantiate
 
-    from .module import CascadeModule, DepthDataModule, thresholds_from
+    from ..evaluation.scoring import thresholds_from
+    from .datamodule import DepthDataModule
+    from .module import CascadeModule
     from .trainer import Trainer
 
     thresholds = thresholds_from(OmegaConf.to_container(cfg.accuracy_thresholds_cm))

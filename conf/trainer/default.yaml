@@ -9,30 +9,30 @@ enable_checkpointing: true
 
 callbacks:
   model_checkpoint:
-    _target_: cascade_torch.training.trainer.ModelCheckpoint
+    _target_: cascade_torch.training.callbacks.ModelCheckpoint
     dirpath: ${paths.output_dir}/checkpoints
     filename: last.ckpt
     # The final model as the cascade's save() writes it; sorts after checkpoints/.
     final_name: model.safetensors
     every_n_stages: 1
   progress_bar:
-    _target_: cascade_torch.training.trainer.ProgressBar
+    _target_: cascade_torch.training.callbacks.ProgressBar
     leave: true
     mininterval: 1.0
   pose_images:
-    _target_: cascade_torch.training.trainer.PoseImageLogger
+    _target_: cascade_torch.training.callbacks.PoseImageLogger
     n_images: ${n_log_images}
     every_n_stages: 5
   # Stop a stage group early when its validation error stops improving.
   early_stopping:
     enabled: false
-    _target_: cascade_torch.training.trainer.EarlyStopping
+    _target_: cascade_torch.training.callbacks.EarlyStopping
     monitor: val_group_error_cm
     patience: 2
     min_delta: 0.0
 
 logger:
-  _target_: cascade_torch.training.trainer.TensorBoardLogger
+  _target_: cascade_torch.training.loggers.TensorBoardLogger
   save_dir: ${paths.output_dir}
   name: tensorboard
   flush_secs: 10
