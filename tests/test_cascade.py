@@ -9,7 +9,7 @@ from cascade_torch import BACKGROUND
 from cascade_torch.camera.pinhole import Camera
 from cascade_torch.model.cascade import (CascadeConfig, CascadedPoseRegressor, CascadeFitter, CheckpointError, FrameSet,
                                    LinearLearner, fit_cascade)
-from cascade_torch.model.features import CompactDepth
+from cascade_torch.data.compact import CompactDepth
 from cascade_torch.learners.forest import ForestLearner
 from cascade_torch.evaluation.metrics import pose_metrics
 from cascade_torch.render.raster import render

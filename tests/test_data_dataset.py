@@ -223,3 +223,21 @@ def test_writer_replaces_datasets_only(tmp_path):
             w.add(torch.zeros(1, 5, 5), torch.zeros(1, 5, 5, dtype=torch.uint8), torch.zeros(1, 38),
                   torch.zeros(1, 24), torch.zeros(1, 24, 3), torch.zeros(1, dtype=torch.int32),
                   torch.zeros(1, dtype=torch.int32), torch.zeros(1, dtype=torch.int32))
+
+
+def test_foreground_crops_hold_the_frames(tmp_path):
+    path = tmp_path / "ds"
+    _write(path)
+    ds = DepthDataset(path, split="train")
+    ref = ds.batch(np.arange(len(ds)))["depth"]
+    rows = [3, 0, 2]
+    flat, offsets, boxes = ds.foreground_crops(rows, chunk=2)
+    assert flat.dtype == np.uint16 and offsets.dtype == np.int64 and boxes.shape == (3, 4)
+    for k, r in enumerate(rows):
+        x0, y0, w, h = (int(v) for v in boxes[k])
+        crop = flat[offsets[k]: offsets[k] + w * h].reshape(h, w).astype(np.float32) / 1000.0
+        img = np.full((H, W), BACKGROUND, dtype=np.float32)
+        img[y0: y0 + h, x0: x0 + w] = np.where(crop > 0, crop, np.float32(BACKGROUND))
+        assert torch.equal(torch.from_numpy(img), ref[r])
+    whole = ds.foreground_crops()
+    assert whole[0].shape[0] >= flat.shape[0] and whole[1].shape == (len(ds),)

@@ -8,9 +8,10 @@ import torch
 
 from cascade_torch import BACKGROUND
 from cascade_torch.camera.pinhole import Camera
-from cascade_torch.model.features import (CompactDepth, FeatureSpec, candidate_joints, compute_features,
-                                    features_from_image, joint_probe_radii, part_radius_ratios, probe_matrix,
-                                    sample_features)
+from cascade_torch.data.compact import CompactDepth
+from cascade_torch.model.features import (FeatureSpec, candidate_joints, compute_features, joint_probe_radii,
+                                          part_radius_ratios, sample_features)
+from cascade_torch.ops.probes import features_from_image, probe_matrix
 from cascade_torch.skeleton.definition import Skeleton
 
 

@@ -15,7 +15,8 @@ from types import SimpleNamespace
 import torch
 
 from cascade_torch import BACKGROUND
-from cascade_torch.model.features import CompactDepth, compute_features, sample_features
+from cascade_torch.data.compact import CompactDepth
+from cascade_torch.model.features import compute_features, sample_features
 from cascade_torch.skeleton.definition import Skeleton
 
 

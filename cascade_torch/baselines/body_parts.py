@@ -38,6 +38,7 @@ from .. import BACKGROUND
 from ..skeleton.body import N_PARTS, PART_NAMES, BodyModel, BodySampler
 from ..camera.pinhole import Camera
 from ..learners.forest import FlatForest
+from ..ops.foreground import is_foreground, pixel_rays, select_foreground
 from ..skeleton.definition import Skeleton
 
 __all__ = [
@@ -222,15 +223,11 @@ def evenly_spaced_foreground(depth: Tensor, n_points: int) -> Tuple[Tensor, Tens
     if not isinstance(n_points, int) or n_points < 1:
         raise BodyPartsError(f"n_points must be an int >= 1, got {n_points!r}")
     B = depth.shape[0]
-    fg = ((depth < BACKGROUND) & (depth > 0)).reshape(B, -1)
-    c = torch.cumsum(fg.to(torch.int64), 1)
-    count = c[:, -1:]  # (B, 1)
-    i = torch.arange(n_points, dtype=torch.int64).unsqueeze(0)
-    # the t-th foreground pixel, t = floor((i + 1/2) n / P) when thinning, t = i otherwise
-    t = torch.where(count > n_points, ((2 * i + 1) * count) // (2 * n_points), i)
-    valid = i < count
-    pos = torch.searchsorted(c, (t + 1).clamp(max=c.shape[1]))
-    pos = torch.where(valid, pos.clamp(max=fg.shape[1] - 1), torch.zeros_like(pos))
+    # the baseline counts everything below BACKGROUND itself, not below the cascade's 50 m
+    fg = is_foreground(depth, float(BACKGROUND)).reshape(B, -1)
+    pos, count = select_foreground(fg, n_points, repeat=False)
+    valid = torch.arange(n_points, dtype=torch.int64).unsqueeze(0) < count.unsqueeze(1)
+    pos = torch.where(valid, pos, torch.zeros_like(pos))
     return pos, valid
 
 
@@ -571,7 +568,9 @@ class BodyPartPoseEstimator(nn.Module):
         rows, cols = pos // W, pos % W
         z = depth.reshape(B, -1).gather(1, pos).float()
         z = torch.where(valid, z, torch.zeros_like(z))
-        points = torch.stack([(cols.float() - cam.cx) / cam.fx * z, (rows.float() - cam.cy) / cam.fy * z, z], -1)
+        intr = torch.tensor([cam.fx, cam.fy, cam.cx, cam.cy], dtype=torch.float32)
+        rx, ry = pixel_rays(cols.float(), rows.float(), intr)
+        points = torch.stack([rx * z, ry * z, z], -1)
         probs = torch.zeros(B, P, N_LABELS)
         fb, fp = valid.nonzero(as_tuple=True)
         if fb.numel():

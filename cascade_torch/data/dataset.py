@@ -577,6 +577,44 @@ class DepthDataset(torch.utils.data.Dataset):
             "index": torch.from_numpy(rows.copy()),
         }
 
+    def foreground_crops(self, indices: Optional[Union[Sequence[int], np.ndarray, Tensor]] = None,
+                         chunk: int = 4096) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Frames `indices` (positions in this split; all if None) as dense foreground crops.
+
+        The folder stores only foreground pixels plus a packed mask per bounding box;
+        random access to pixels (probe features) needs each box expanded once into a
+        dense crop, about 2 bytes per box pixel, with 0 where the box holds background.
+        This is the layout `data.compact.CompactDepth` reads.
+
+        Args:
+            indices: positions in the split, in order; all frames if None.
+            chunk: frames decoded per numpy pass (bounds the temporaries).
+
+        Returns:
+            flat: (T,) uint16 millimetres, the crops back to back (row-major each).
+            offsets: (B,) int64 start of each crop in `flat`.
+            boxes: (B, 4) int64 (x0, y0, w, h) of each crop.
+        """
+        sel = np.arange(len(self), dtype=np.int64) if indices is None else np.asarray(
+            indices.cpu().numpy() if isinstance(indices, Tensor) else indices, dtype=np.int64)
+        frames = self.indices[sel]
+        bbox = np.asarray(self._bbox[frames]).astype(np.int64)  # y0, x0, h, w
+        hw = bbox[:, 2] * bbox[:, 3]
+        offsets = np.concatenate([[0], np.cumsum(hw)]).astype(np.int64)
+        flat = np.zeros(int(offsets[-1]), dtype=np.uint16)
+        for a in range(0, frames.shape[0], chunk):
+            fr = frames[a: a + chunk]
+            vs, ve = self._voff[fr], self._voff[fr + 1]
+            ms, me = self._moff[fr], self._moff[fr + 1]
+            bits = np.unpackbits(np.asarray(self._mask[_ranges(ms, me - ms)]))
+            h = hw[a: a + chunk]
+            on = bits[_ranges(8 * (np.cumsum(me - ms) - (me - ms)), h)].astype(bool)
+            dense = np.zeros(int(h.sum()), dtype=np.uint16)
+            dense[on] = np.asarray(self._depth[_ranges(vs, ve - vs)])
+            flat[offsets[a]: offsets[a] + dense.shape[0]] = dense
+        boxes = np.stack([bbox[:, 1], bbox[:, 0], bbox[:, 3], bbox[:, 2]], 1).copy()
+        return flat, offsets[:-1].copy(), boxes
+
     def __getitem__(self, i: int) -> Dict[str, Any]:
         """One frame: like `batch([i])` without the batch dimension; `clip` is the clip id string."""
         b = self.batch([i])

@@ -680,7 +680,7 @@ class FrameSet:
 def _as_frameset(x: Any) -> Optional[FrameSet]:
     if x is None or isinstance(x, FrameSet):
         return x
-    if hasattr(x, "indices") and hasattr(x, "_bbox"):
+    if hasattr(x, "indices") and hasattr(x, "foreground_crops"):
         return FrameSet.from_dataset(x)
     raise TypeError(f"expected a FrameSet or DepthDataset, got {type(x).__name__}")
 

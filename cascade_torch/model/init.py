@@ -15,7 +15,9 @@ spaced ones (repeats if fewer). The selection depends only on which grid pixels
 are foreground, so the full-image path (`foreground_points`, scriptable) and the
 compact-storage path (`foreground_points_compact`, training) give identical
 points. A frame without foreground gets the root at `default_root` and
-`valid = False`; no NaN, no exception.
+`valid = False`; no NaN, no exception. The kernels (foreground test, selection,
+back-projection, mean shift) are `ops.foreground`'s, shared with the runtime and
+the body-part baseline.
 """
 
 from typing import Optional, Tuple
@@ -23,44 +25,22 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor
 
-from .features import CompactDepth, DepthSource, _intrinsics
+from .features import _intrinsics
+from ..data.compact import CompactDepth, DepthSource
+from ..ops.foreground import evenly_spaced_ranks, is_foreground, mean_shift, mean_shift_cm, pixel_rays
+from ..ops.foreground import foreground_points as grid_foreground_points, grid_rays
 from ..skeleton.definition import Skeleton
 
 DEFAULT_ROOT = (0.0, 0.0, 2.5)
 
 
-def is_foreground(depth: Tensor) -> Tensor:
-    """0 < depth < BACKGROUND / 2 (50 m) as bool; NaN is background."""
-    return (depth > 0) & (depth < 50.0)  # a literal: TorchScript cannot read module globals
-
-
-def _select(fg: Tensor, n_points: int) -> Tuple[Tensor, Tensor]:
-    """Evenly spaced foreground entries of each row.
-
-    Args:
-        fg: (B, L) bool, row-major grid foreground.
-        n_points: M.
-
-    Returns:
-        pos: (B, M) long positions in [0, L) (0 where a row has no foreground);
-        count: (B,) long number of foreground entries.
-    """
-    c = torch.cumsum(fg.to(torch.int64), 1)
-    count = c[:, -1]
-    i = torch.arange(n_points, dtype=torch.int64, device=fg.device)
-    # the t-th foreground entry (0-based) for t = floor((i + 1/2) n / M), integer-exact
-    t = ((2 * i + 1).unsqueeze(0) * count.unsqueeze(1)) // (2 * n_points)
-    pos = torch.searchsorted(c, t + 1)
-    return pos.clamp(max=fg.shape[1] - 1), count
-
-
 def foreground_points(depth: Tensor, intrinsics: Tensor, stride: int = 4,
                       n_points: int = 256) -> Tuple[Tensor, Tensor]:
-    """Subsampled foreground point cloud of full depth images.
+    """Subsampled foreground point cloud of full depth images (`ops.foreground.foreground_points`).
 
     Args:
         depth: (B, H, W) float32 metres, `BACKGROUND` (or <= 0, or NaN) where empty.
-        intrinsics: (4,) fx, fy, cx, cy.
+        intrinsics: (4,) float32 fx, fy, cx, cy.
         stride: grid spacing in pixels.
         n_points: M points per frame.
 
@@ -68,19 +48,9 @@ def foreground_points(depth: Tensor, intrinsics: Tensor, stride: int = 4,
         points: (B, M, 3) camera-frame metres (zeros for empty frames).
         count: (B,) long foreground grid pixels per frame.
     """
-    g = depth[:, ::stride, ::stride]
-    B, Hg, Wg = g.shape[0], g.shape[1], g.shape[2]
-    flat = g.reshape(B, Hg * Wg)
-    fg = is_foreground(flat)
-    pos, count = _select(fg, n_points)
-    z = torch.gather(flat, 1, pos)
-    u = (pos % Wg).to(depth.dtype) * stride
-    v = torch.div(pos, Wg, rounding_mode="floor").to(depth.dtype) * stride
-    ok = (count > 0).unsqueeze(1)
-    z = torch.where(ok, z, torch.zeros_like(z))
-    x = (u - intrinsics[2]) / intrinsics[0] * z
-    y = (v - intrinsics[3]) / intrinsics[1] * z
-    return torch.stack([x, y, z], -1), count
+    rays = grid_rays(intrinsics, depth.shape[1], depth.shape[2], stride)
+    pts4, count = grid_foreground_points(depth, rays, stride, n_points)
+    return pts4[:, :3].transpose(1, 2), count
 
 
 def foreground_points_compact(src: CompactDepth, intrinsics: Tensor, stride: int = 4,
@@ -100,7 +70,6 @@ def foreground_points_compact(src: CompactDepth, intrinsics: Tensor, stride: int
     pts = torch.zeros(B, n_points, 3)
     cnt = torch.zeros(B, dtype=torch.int64)
     s = stride
-    i = torch.arange(n_points, dtype=torch.int64)
     for a in range(0, B, chunk):
         sub = src.select(torch.arange(a, min(B, a + chunk)))
         b = len(sub)
@@ -123,75 +92,17 @@ def foreground_points_compact(src: CompactDepth, intrinsics: Tensor, stride: int
         cs0 = torch.cat([torch.zeros(1, dtype=torch.int64), cs])
         base = cs0[start]
         count = cs0[start + n] - base
-        t = ((2 * i + 1).unsqueeze(0) * count.unsqueeze(1)) // (2 * n_points)
+        t = evenly_spaced_ranks(count, n_points)
         pos = torch.searchsorted(cs, base.unsqueeze(1) + t + 1).clamp(max=max(frame.shape[0] - 1, 0))
         ok = (count > 0).unsqueeze(1)
         if frame.shape[0] == 0:
             continue
         z = torch.where(ok, d[pos], torch.zeros(1))
         uu, vv = u[pos].to(torch.float32), v[pos].to(torch.float32)
-        x = (uu - intrinsics[2]) / intrinsics[0] * z
-        y = (vv - intrinsics[3]) / intrinsics[1] * z
-        pts[a: a + b] = torch.stack([x, y, z], -1)
+        rx, ry = pixel_rays(uu, vv, intrinsics)
+        pts[a: a + b] = torch.stack([rx * z, ry * z, z], -1)
         cnt[a: a + b] = count
     return pts, cnt
-
-
-def mean_shift(points: Tensor, bandwidth: float = 0.15, iters: int = 10) -> Tensor:
-    """Mode of each point cloud by Gaussian-kernel mean shift, started at the median.
-
-    Ten iterations at the default bandwidth do not reach the mode (the shift is still
-    millimetres per step), so the start matters: starting at the median of a 128-point
-    subsample instead took the quick experiment (seed 3) from 7.4 to 8.1 cm.
-
-    Args:
-        points: (B, M, 3).
-        bandwidth: kernel standard deviation h, metres.
-        iters: fixed number of iterations (each costs O(M)).
-
-    Returns:
-        (B, 3) modes.
-    """
-    pt = points.transpose(1, 2)
-    return mean_shift_cm(torch.cat([pt, torch.ones_like(pt[:, :1])], 1), bandwidth, iters)
-
-
-def mean_shift_cm(pt4: Tensor, bandwidth: float = 0.15, iters: int = 10) -> Tensor:
-    """`mean_shift` of coordinate-major homogeneous points pt4 (B, 4, M) (rows x, y, z, 1)."""
-    m0 = torch.median(pt4[:, :3], dim=2).values  # (B, 3)
-    # centred, so the expanded distance below loses few digits; the row of ones makes one
-    # matmul give the kernel-weighted sum and the total weight
-    pt4 = pt4 - torch.cat([m0, torch.zeros_like(m0[:, :1])], 1).unsqueeze(2)
-    pc = pt4[:, :3]  # row-contiguous, as the products below want
-    inv = -0.5 / (bandwidth * bandwidth)
-    pp = (pc * pc).sum(1) * inv  # (B, M)
-    if pt4.shape[0] <= 8:
-        # few frames: operations, not elements, cost; the logit inv |p - m|^2 is one
-        # product of the row [m, 1, |m|^2] with the rows [-2 inv p, inv |p|^2, inv], and
-        # the weighted sums one product with the points (their last entry is the weight)
-        B = pt4.shape[0]
-        P5 = torch.cat([pc * (-2.0 * inv), pp.unsqueeze(1), torch.full_like(pp, inv).unsqueeze(1)], 1)
-        ptT = pt4.transpose(1, 2).contiguous()  # (B, M, 4)
-        one = torch.ones(B, 1, 1, dtype=pt4.dtype, device=pt4.device)
-        m3 = torch.zeros(B, 1, 3, dtype=pt4.dtype, device=pt4.device)
-        for _ in range(iters):
-            mh = torch.cat([m3, one, (m3 * m3).sum(2, keepdim=True)], 2)
-            s3 = torch.bmm(torch.exp(torch.bmm(mh, P5)), ptT)  # (B, 1, 4)
-            w3 = s3[:, :, 3:]
-            m3 = torch.where(w3 > 0, s3[:, :, :3] / w3, m3)
-        return m0 + m3.squeeze(1)
-    m = torch.zeros_like(m0)  # (B, 3), relative to m0
-    for _ in range(iters):
-        # inv |p - m|^2 = inv |p|^2 - 2 inv m.p + inv |m|^2 (<= 0, so exp cannot overflow);
-        # a batched matmul of B (1 x 3) rows costs more than these broadcasts
-        ma = m * (-2.0 * inv)
-        mm = (m * m).sum(1, keepdim=True) * inv
-        logit = torch.addcmul(pp, pc[:, 0], ma[:, 0:1])
-        logit = logit.addcmul_(pc[:, 1], ma[:, 1:2]).addcmul_(pc[:, 2], ma[:, 2:3]).add_(mm)
-        s = torch.matmul(pt4, torch.exp(logit).unsqueeze(2)).squeeze(2)  # (B, 4)
-        w = s[:, 3:]
-        m = torch.where(w > 0, s[:, :3] / w.clamp_min(1e-30), m)
-    return m0 + m
 
 
 def pose_from_mode(mode: Tensor, count: Tensor, a_pose: Tensor, root_offset: Tensor,
@@ -259,9 +170,10 @@ def root_mode(depth: DepthSource, camera, bandwidth: float = 0.15, iters: int = 
             raise ValueError(f"depth must have shape (B, {H}, {W}) for this camera, got {tuple(depth.shape)}")
         B = depth.shape[0]
         modes, counts = [], []
+        rays = grid_rays(intr, H, W, stride)
         for a in range(0, B, chunk):
-            pts, cnt = foreground_points(depth[a: a + chunk].float(), intr, stride, n_points)
-            modes.append(mean_shift(pts, bandwidth, iters))
+            pts4, cnt = grid_foreground_points(depth[a: a + chunk].float(), rays, stride, n_points)
+            modes.append(mean_shift_cm(pts4, bandwidth, iters))
             counts.append(cnt)
         if B == 0:
             return torch.zeros(0, 3), torch.zeros(0, dtype=torch.int64)

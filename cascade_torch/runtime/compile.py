@@ -35,7 +35,9 @@ import torch
 from torch import Tensor, nn
 
 from .. import BACKGROUND
-from ..model.init import is_foreground, mean_shift_cm, pose_from_mode
+from ..model.init import pose_from_mode
+from ..ops.foreground import foreground_points as foreground_points_fast, grid_rays, mean_shift_cm
+from ..ops.probes import combine_probes, gather_depth, probe_offsets, project_folded, relative_depth, transform_probes
 
 __all__ = ["FastCascade", "FastStage", "RuntimeBuildError", "forest_arrays", "block_tables", "fk_plan",
            "stage_schedule", "compose_affine", "grid_rays", "foreground_points_fast"]
@@ -432,117 +434,6 @@ def stage_schedule(skeleton: nn.Module, stages: Sequence[Tuple[set, set]]) -> Li
     return out
 
 
-# ---------------------------------------------------------------------------- init
-def grid_rays(intrinsics: Tensor, height: int, width: int, stride: int) -> Tensor:
-    """Per grid pixel of `foreground_points`, the factors that turn a depth into x and y.
-
-    Computed with the same float32 operations as `foreground_points`, so
-    `rays[0, l] * z` is its x, bit for bit (and `rays[1, l] * z` its y).
-
-    Args:
-        intrinsics: (4,) fx, fy, cx, cy. height, width: the image. stride: grid spacing.
-
-    Returns:
-        (2, Hg * Wg) float32, Hg = ceil(height / stride), Wg = ceil(width / stride).
-    """
-    Hg, Wg = -(-height // stride), -(-width // stride)
-    u = torch.arange(Wg, dtype=torch.float32) * stride
-    v = torch.arange(Hg, dtype=torch.float32) * stride
-    x = (u - intrinsics[2]) / intrinsics[0]
-    y = (v - intrinsics[3]) / intrinsics[1]
-    return torch.stack([x.unsqueeze(0).expand(Hg, Wg), y.unsqueeze(1).expand(Hg, Wg)]).reshape(2, Hg * Wg)
-
-
-def foreground_points_fast(depth: Tensor, rays: Tensor, stride: int, n_points: int) -> Tuple[Tensor, Tensor]:
-    """`init.foreground_points` without its full-grid cumsum and search: identical points.
-
-    The t-th foreground grid pixel of a frame is row `start + t` of the foreground's
-    (frame, row, col) list, so the evenly spaced subsample needs one pass over the grid
-    instead of a cumulative sum, a copy and a binary search per point.
-
-    Args:
-        depth: (B, H, W) float32 metres. rays: (2, Hg Wg) from `grid_rays` for this
-            image size and stride.
-
-    Returns:
-        points (B, 4, M) coordinate-major rows x, y, z, 1 (the layout `init.mean_shift_cm`
-        takes), count (B,) long; the points of `foreground_points`, bit for bit.
-    """
-    B, H, W = depth.shape[0], depth.shape[1], depth.shape[2]
-    Hg, Wg = (H + stride - 1) // stride, (W + stride - 1) // stride
-    G = Hg * Wg
-    dev = depth.device
-    # nonzero costs per element scanned and a person covers a few per cent of the grid:
-    # find the runs of the grid rows that hold a candidate (minimum < 50 m, or NaN, which
-    # `>=` fails), then test only their grid pixels with `is_foreground`
-    L = 0
-    if B * H * W >= 131072:
-        for run in (32, 16, 8):
-            if L == 0 and W % run == 0 and run % stride == 0:
-                L = run
-    if L > 0:
-        # runs of L image pixels of the grid rows, read in place: a compact copy of a large
-        # grid (a fresh output, written to memory) costs more than the rest of this
-        # function (this way: one 512 x 424 frame 292 -> 266 us, 128 of them 349 -> 224 us
-        # per frame, 128 frames of 256 x 212 90 -> 77 us per frame); the off-grid pixels
-        # of a run only add candidates. A small image stays in cache, and there the copy
-        # needs fewer operations.
-        nl = W // L
-        runs = torch.nonzero(torch.logical_not(depth[:, ::stride].unflatten(2, (nl, L)).amin(3) >= 50.0)
-                             .view(-1)).squeeze(1)  # flat (frame, row, run)
-        frame = torch.div(runs, Hg * nl, rounding_mode="floor")
-        rem = runs - frame * (Hg * nl)  # row * nl + run
-        row = torch.div(rem, nl, rounding_mode="floor")
-        col = rem - row * nl
-        k = L // stride  # grid pixels per run, a power of two (L is, and stride divides it)
-        shift = 0
-        while (1 << shift) < k:
-            shift += 1
-        # the runs' pixels, copied whole (a row copy per run, not an index per pixel)
-        px = depth.reshape(-1, L).index_select(0, (frame * H + row * stride) * nl + col)[:, ::stride]
-        px = px.contiguous().view(-1)  # (run, grid pixel), flat
-        hit = torch.nonzero(is_foreground(px)).squeeze(1)
-        zc = px.index_select(0, hit)
-        cand = (frame * G + row * Wg + col * k).index_select(0, torch.bitwise_right_shift(hit, shift)) \
-            + torch.bitwise_and(hit, k - 1)
-    else:
-        # a compact copy of the grid, scanned in runs of 8 grid pixels (the tail past the
-        # last full run is always a candidate)
-        flat = depth[:, ::stride, ::stride].contiguous().view(-1)
-        n = flat.shape[0]
-        n8 = n - n % 8
-        runs = torch.nonzero(torch.logical_not(flat[:n8].view(-1, 8).amin(1) >= 50.0)).squeeze(1)
-        cidx = torch.add(torch.arange(8, dtype=torch.int64, device=dev), runs.unsqueeze(1), alpha=8).view(-1)
-        if n8 < n:
-            cidx = torch.cat([cidx, torch.arange(n8, n, dtype=torch.int64, device=dev)])
-        vals = torch.take(flat, cidx)
-        keep = torch.nonzero(is_foreground(vals)).squeeze(1)
-        cand = cidx.index_select(0, keep)
-        zc = vals.index_select(0, keep)
-    # cand: flat (frame, row, col) grid index of the foreground, sorted; zc: its depth
-    # a sentinel past the last frame keeps the list non-empty without a branch on its
-    # (data-dependent) length, so that torch.export can trace this function
-    cand = torch.cat([cand, torch.full((1,), B * G, dtype=torch.int64, device=dev)])
-    zc = torch.cat([zc, torch.zeros(1, dtype=depth.dtype, device=dev)])
-    N = cand.shape[0]
-    # one binary search per frame boundary
-    bounds = torch.searchsorted(cand, torch.arange(B + 1, dtype=torch.int64, device=dev) * G)
-    count = bounds[1:] - bounds[:-1]
-    ones = torch.ones(B, 1, n_points, dtype=depth.dtype, device=dev)
-    i = torch.arange(n_points, dtype=torch.int64, device=dev)
-    t = ((2 * i + 1).unsqueeze(0) * count.unsqueeze(1)) // (2 * n_points)
-    sel = (bounds[:-1].unsqueeze(1) + t).clamp(max=N - 1).view(-1)
-    pos = cand.index_select(0, sel).view(B, 1, n_points)
-    z = torch.where((count > 0).view(B, 1, 1), zc.index_select(0, sel).view(B, 1, n_points),
-                    torch.zeros(1, dtype=depth.dtype))
-    # grid pixel within its frame (a frame without foreground reads its neighbour's: z = 0
-    # there); table lookups instead of integer division
-    local = (pos - (torch.arange(B, dtype=torch.int64, device=dev) * G).view(B, 1, 1)).clamp(0, G - 1)
-    x = torch.take(rays[0], local) * z
-    y = torch.take(rays[1], local) * z
-    return torch.cat([x, y, z, ones], 1), count
-
-
 # ---------------------------------------------------------------------------- modules
 class FastStage(nn.Module):
     """One or more independent cascade stages evaluated as one fused step.
@@ -714,8 +605,9 @@ class FastStage(nn.Module):
         """
         B = T.shape[3]
         if B == 1:
-            # (3, P) = rows u w, v w, w: a short, wide matmul (a tall, narrow one is ~5x slower)
-            uvw1 = torch.mm(torch.take(T, self.probe_rows_t), self.A)
+            # (3, P) = rows u w, v w, w: a short, wide matmul (a tall, narrow one is ~5x slower);
+            # with the image padded, the off-image test is a clamp, so this is not `project_folded`
+            uvw1 = transform_probes(torch.take(T, self.probe_rows_t), self.A)
             uv1 = torch.floor(uvw1[0:2] / uvw1[2:3].clamp_min(1e-6))
             if padded:
                 # a probe off the image (or behind the camera: huge |u|) lands on the border
@@ -724,10 +616,10 @@ class FastStage(nn.Module):
             else:
                 uvc1 = torch.clamp(uv1, self.uv_lo1, self.uv_hi1)
                 inside1 = (uv1 == uvc1).all(0) & (uvw1[2] > 1e-6)
-                d1 = torch.where(inside1, torch.take(depth_flat, torch.mm(self.lin_img, uvc1).long()),
-                                 torch.full_like(uvw1[2:3], self.background))
+                d1 = gather_depth(depth_flat, torch.mm(self.lin_img, uvc1).long(), inside1, self.background)
             if self.feature_mode == 1:
-                d1 = (d1 - uvw1[2:3]).clamp(-self.feature_clip, self.feature_clip)
+                d1 = relative_depth(d1, uvw1[2:3], self.feature_clip)
+            # combine_probes' difference as one matmul: one op instead of two slices and a sub
             return torch.mm(self.diff_row, d1.view(2, self.n_feat))
         if len(self.group_A) > 0 and B > self.small_batch:
             parts: List[Tensor] = []
@@ -744,19 +636,11 @@ class FastStage(nn.Module):
         na4 = A.shape[0]
         P = A.shape[1]
         Mt = T.view(self.n_nodes * 12, B).index_select(0, rows).view(3, na4, B).transpose(1, 2)
-        uvw = torch.mm(Mt.reshape(3 * B, na4), A).view(3, B, P)
-        w = uvw[2]
-        # behind the camera w is clamped, so |u| is huge and the probe lands off the image
-        uv = torch.floor_(uvw[0:2] / w.clamp_min(1e-6))
-        u, v = uv[0], uv[1]
-        uc = u.clamp(0.0, self.width - 1.0)  # scalar bounds: much faster than tensor bounds
-        vc = v.clamp(0.0, self.height - 1.0)
-        inside = (uc == u).logical_and_(vc == v)
-        # a gather per frame row needs no frame offsets (and the index stays exact in float32)
-        d = torch.where(inside, depth_flat.gather(1, torch.add(uc, vc, alpha=self.width).long()), self.background)
-        if self.feature_mode == 1:
-            d = (d - w).clamp(-self.feature_clip, self.feature_clip)
-        return d[:, : P // 2] - d[:, P // 2:]
+        uvw = transform_probes(Mt.reshape(3 * B, na4), A).view(3, B, P)
+        index, inside = project_folded(uvw, self.height, self.width)
+        # a gather per frame row needs no frame offsets
+        d = gather_depth(depth_flat, index, inside, self.background)
+        return combine_probes(d, uvw[2], self.feature_mode, self.feature_clip)
 
     def features(self, q: Tensor, zb: Tensor, depth: Tensor) -> Tensor:
         """(B, U) depth differences of the stage's used features under pose q; depth (B, H, W)."""
@@ -1007,16 +891,11 @@ class FastCascade(nn.Module):
         U = nf
         na = max(len(anchors), 1)
         # A[4 a + c, p]: homogeneous offset of probe p (a probes 0..U-1, then b probes) on anchor a
-        A = torch.zeros(na, 4, 2 * U)
         if U:
-            oa, ob = torch.cat(off_a), torch.cat(off_b)
-            ca, cb = torch.tensor(cols_a), torch.tensor(cols_b)
-            k = torch.arange(U)
-            for c in range(3):
-                A[ca, c, k] = oa[:, c]
-                A[cb, c, U + k] = ob[:, c]
-            A[ca, 3, k] = 1.0
-            A[cb, 3, U + k] = 1.0
+            A = probe_offsets(torch.tensor(cols_a + cols_b, dtype=torch.long),
+                              torch.cat(off_a + off_b), na).view(na, 4, 2 * U)
+        else:
+            A = torch.zeros(na, 4, 0)
         nodes = [jn[a] for a in anchors] if anchors else [0]
         probe_rows = torch.tensor([(jn[rj] if root_frame and c < 3 else nd) * 16 + r * 4 + c
                                    for r in range(3) for nd in nodes for c in range(4)])
