@@ -7,6 +7,7 @@ import torch
 
 from cascade_torch import BACKGROUND
 from cascade_torch.camera.pinhole import Camera
+from cascade_torch.data.compact import CompactDepth
 from cascade_torch.evaluation.metrics import pose_metrics
 from cascade_torch.io.checkpoint import CheckpointError
 from cascade_torch.learners.forest import ForestLearner
@@ -18,7 +19,6 @@ from cascade_torch.model.cascade import (
     LinearLearner,
     fit_cascade,
 )
-from cascade_torch.model.features import CompactDepth
 from cascade_torch.render.raster import render
 from cascade_torch.skeleton.definition import Skeleton
 
