@@ -44,13 +44,15 @@ def data():
 
 
 def _cfg(**kw):
-    base = dict(root_stages=2, torso_stages=2, limb_stages=1, n_features=120, seed=5)
+    # in-sample updates and the light initialisation these tests were written with (not the conf/ defaults)
+    base = dict(root_stages=2, torso_stages=2, limb_stages=1, n_features=120, seed=5, state_update="in_sample",
+                init_bandwidth=0.1, init_stride=4, init_points=256)
     base.update(kw)
     return CascadeConfig(**base)
 
 
 def _learner():
-    return ForestLearner(n_trees=4, max_depth=6, max_features=0.5, n_jobs=1)
+    return ForestLearner(n_trees=4, max_depth=6, max_features=0.5, min_samples_leaf=1, n_jobs=1)
 
 
 @pytest.fixture(scope="module")

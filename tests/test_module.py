@@ -50,8 +50,9 @@ def dm(tmp_path_factory):
 def _module(stages=(1, 1, 1)):
     from cascade_torch.model.cascade import CascadeConfig, LinearLearner
 
+    # ridge regression has no out-of-bag predictions: in-sample updates (conf/'s default is oob)
     cfg = CascadeConfig(root_stages=stages[0], torso_stages=stages[1], limb_stages=stages[2], n_features=24,
-                        seed=1, init_points=256)
+                        seed=1, init_points=256, init_bandwidth=0.1, init_stride=4, state_update="in_sample")
     return CascadeModule(cfg, LinearLearner(), eval_batch_size=16)
 
 

@@ -37,6 +37,7 @@ from torch import Tensor, nn
 from .. import BACKGROUND
 from ..skeleton.body import N_PARTS, PART_NAMES, BodyModel, BodySampler
 from ..camera.pinhole import Camera
+from ..config.constraints import BODY_PARTS, check_value
 from ..learners.forest import FlatForest
 from ..skeleton.definition import Skeleton
 
@@ -89,6 +90,16 @@ class BodyPartsError(ValueError):
     """A bad argument of the body-part baseline; the message names it and what was expected."""
 
 
+def _error(key: str, message: str) -> BodyPartsError:
+    return BodyPartsError(f"{key}: {message}")
+
+
+def _check(**values: Any) -> None:
+    """Check arguments against `config.constraints.BODY_PARTS` (in the order given)."""
+    for key, value in values.items():
+        check_value(key, value, BODY_PARTS[key], _error)
+
+
 # --------------------------------------------------------------------------- features
 def sample_offsets(n_features: int, radius: float, unary_fraction: float = 0.25,
                    generator: Optional[torch.Generator] = None) -> Tensor:
@@ -104,12 +115,7 @@ def sample_offsets(n_features: int, radius: float, unary_fraction: float = 0.25,
     Returns:
         (F, 2, 2) float32: `[:, 0]` is u, `[:, 1]` is v, each (column, row) pixel-metres.
     """
-    if not isinstance(n_features, int) or n_features < 1:
-        raise BodyPartsError(f"n_features must be an int >= 1, got {n_features!r}")
-    if not (isinstance(radius, (int, float)) and math.isfinite(radius) and radius > 0):
-        raise BodyPartsError(f"radius must be > 0 pixel-metres, got {radius!r}")
-    if not 0.0 <= unary_fraction <= 1.0:
-        raise BodyPartsError(f"unary_fraction must be in [0, 1], got {unary_fraction!r}")
+    _check(n_features=n_features, radius=radius, unary_fraction=unary_fraction)
     u = torch.rand(n_features, 2, 2, generator=generator, dtype=torch.float64)
     r = radius * u[..., 0].sqrt()
     a = 2.0 * math.pi * u[..., 1]
@@ -186,8 +192,7 @@ def sample_training_pixels(labels: Tensor, n_per_image: int,
     """
     if labels.dim() != 3:
         raise BodyPartsError(f"labels must be (B, H, W), got {list(labels.shape)}")
-    if not isinstance(n_per_image, int) or n_per_image < 1:
-        raise BodyPartsError(f"n_per_image must be an int >= 1, got {n_per_image!r}")
+    _check(n_per_image=n_per_image)
     B, H, W = labels.shape
     fg = (labels.reshape(B, -1) > 0).nonzero()  # (M, 2) sorted by frame
     if fg.shape[0] == 0:
@@ -219,8 +224,7 @@ def evenly_spaced_foreground(depth: Tensor, n_points: int) -> Tuple[Tensor, Tens
         valid: (B, P) bool, False at padding.
     """
     _check_depth(depth)
-    if not isinstance(n_points, int) or n_points < 1:
-        raise BodyPartsError(f"n_points must be an int >= 1, got {n_points!r}")
+    _check(n_points=n_points)
     B = depth.shape[0]
     fg = ((depth < BACKGROUND) & (depth > 0)).reshape(B, -1)
     c = torch.cumsum(fg.to(torch.int64), 1)
@@ -361,8 +365,7 @@ def fit_part_classifier_chunks(chunks: Iterable[Tuple[Tensor, Tensor]], *, n_per
     Returns:
         The fitted `PartClassifier`.
     """
-    if kind not in ("random", "extra"):
-        raise BodyPartsError(f"kind must be 'random' or 'extra', got {kind!r}")
+    _check(kind=kind)
     g = torch.Generator().manual_seed(int(seed))
     offsets = sample_offsets(n_features, radius, unary_fraction, g)
     Xs: List[Tensor] = []
@@ -406,10 +409,7 @@ def weighted_mean_shift(points: Tensor, weights: Tensor, seeds: Tensor, bandwidt
         modes: (B, Q, K, 3). density: (B, Q, K) `sum_i w_i k(x_i - mode)`; a seed whose
         kernel covers no weight stays where it is, with density 0.
     """
-    if not bandwidth > 0:
-        raise BodyPartsError(f"bandwidth must be > 0 metres, got {bandwidth!r}")
-    if not isinstance(iters, int) or iters < 0:
-        raise BodyPartsError(f"iters must be an int >= 0, got {iters!r}")
+    _check(bandwidth=bandwidth, iters=iters)
     if points.dim() != 4 or points.shape[-1] != 3:
         raise BodyPartsError(f"points must be (B, Q, P, 3), got {list(points.shape)}")
     B, Q, P, _ = points.shape
@@ -457,8 +457,7 @@ def smooth_probabilities(points: Tensor, valid: Tensor, probs: Tensor, sigma: fl
     Returns:
         (B, P, C) smoothed probabilities (0 at invalid points).
     """
-    if not sigma > 0:
-        raise BodyPartsError(f"sigma must be > 0 metres, got {sigma!r}")
+    _check(sigma=sigma)
     B, P, C = probs.shape
     Ms = min(int(n_sources), P)
     # Evenly spaced over the first `count` entries: over the valid points when they come
@@ -511,23 +510,11 @@ class BodyPartPoseEstimator(nn.Module):
                  max_votes: int = 384, offset_mode: str = "camera", smooth: float = 0.03, smooth_sources: int = 512,
                  chunk: int = 16) -> None:
         super().__init__()
-        if not bandwidth > 0:
-            raise BodyPartsError(f"bandwidth must be > 0 metres, got {bandwidth!r}")
-        if not 0.0 <= prob_threshold < 1.0:
-            raise BodyPartsError(f"prob_threshold must be in [0, 1), got {prob_threshold!r}")
-        for name, v in (("n_points", n_points), ("n_seeds", n_seeds), ("max_votes", max_votes), ("chunk", chunk)):
-            if not isinstance(v, int) or v < 1:
-                raise BodyPartsError(f"{name} must be an int >= 1, got {v!r}")
-        if not isinstance(iters, int) or iters < 0:
-            raise BodyPartsError(f"iters must be an int >= 0, got {iters!r}")
-        if offset_mode not in ("ray", "camera"):
-            raise BodyPartsError(f"offset_mode must be 'ray' or 'camera', got {offset_mode!r}")
-        if not (isinstance(smooth, (int, float)) and smooth >= 0):
-            raise BodyPartsError(f"smooth must be >= 0 metres (0 = off), got {smooth!r}")
+        _check(bandwidth=bandwidth, prob_threshold=prob_threshold, n_points=n_points, n_seeds=n_seeds,
+               max_votes=max_votes, chunk=chunk, iters=iters, offset_mode=offset_mode, smooth=smooth,
+               smooth_sources=smooth_sources)
         self.offset_mode = offset_mode
         self.smooth = float(smooth)
-        if not isinstance(smooth_sources, int) or smooth_sources < 1:
-            raise BodyPartsError(f"smooth_sources must be an int >= 1, got {smooth_sources!r}")
         self.smooth_sources = smooth_sources
         self.classifier = classifier
         self.camera = camera
@@ -795,8 +782,7 @@ def synthetic_frames(n_frames: int, seed: int, camera: Optional[Camera] = None, 
     from ..data.procedural import ProceduralSource
     from ..render.raster import DepthRenderer
 
-    if not isinstance(n_frames, int) or n_frames < 1:
-        raise BodyPartsError(f"n_frames must be an int >= 1, got {n_frames!r}")
+    _check(n_frames=n_frames)
     cam = camera if camera is not None else Camera.kinect_v2()
     skeleton = Skeleton.default()
     body = BodyModel(skeleton)

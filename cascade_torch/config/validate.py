@@ -12,89 +12,34 @@ dataset or fits anything.
 
 from __future__ import annotations
 
-import math
 import re
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Sequence
+from typing import Any, Callable, Dict, Mapping, Optional, Sequence
 
-from omegaconf import DictConfig, ListConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf
+
+from ..skeleton.definition import skeleton_signature
+from .constraints import (CASCADE, DATA, EVALUATE, FOREST, PROTOCOLS, TRAIN, ConfigError, cascade_rules,
+                          check, forest_rules, lookup, oob_rule)
+from .constraints import _ABSENT as _MISSING
+from .constraints import _is_real as _is_num
 
 __all__ = [
     "ConfigError",
     "validate_train_config",
     "validate_evaluate_config",
+    "skeleton_signature",
     "KNOWN_OBJECTIVES",
     "PROTOCOLS",
 ]
 
-KNOWN_OBJECTIVES: Sequence[str] = ("pose_gradient", "joint_position", "euler")
-"""The objectives of the paper's §5.2 (used when `cascade_torch.objectives` does not list its own)."""
-
-PROTOCOLS: Sequence[str] = ("clip", "random_frame")
-SPLITS: Sequence[str] = ("train", "val", "test")
-
-
-class ConfigError(ValueError):
-    """A config value is wrong; `key` is the dotted config key, the message says what was expected."""
-
-    def __init__(self, key: str, message: str) -> None:
-        self.key = key
-        super().__init__(f"{key}: {message}")
-
-
-# ------------------------------------------------------------------------- accessors
-_MISSING = object()
+KNOWN_OBJECTIVES: Sequence[str] = tuple(CASCADE["objective"][0].choices)  # type: ignore[union-attr]
+"""The objectives of the paper's §5.2."""
 
 
 def _get(cfg: Any, key: str, default: Any = _MISSING) -> Any:
     """Value at dotted `key` (resolved), or `default` when absent."""
-    node = cfg
-    for part in key.split("."):
-        if isinstance(node, (DictConfig, Mapping)) and part in node:
-            node = node[part]
-        else:
-            return default
-    if isinstance(node, (DictConfig, ListConfig)):
-        return OmegaConf.to_container(node, resolve=True)
-    return node
-
-
-def _is_int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _is_num(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(float(v))
-
-
-def _int(cfg: Any, key: str, lo: Optional[int] = None, hi: Optional[int] = None, nullable: bool = False) -> None:
-    v = _get(cfg, key)
-    if v is _MISSING or (v is None and nullable):
-        return
-    rng = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
-    if not _is_int(v) or (lo is not None and v < lo) or (hi is not None and v > hi):
-        raise ConfigError(key, f"expected an integer {rng}{' or null' if nullable else ''}, got {v!r}")
-
-
-def _num(cfg: Any, key: str, lo: float, hi: float = math.inf, lo_open: bool = False, hi_open: bool = False,
-         nullable: bool = False, unit: str = "") -> None:
-    v = _get(cfg, key)
-    if v is _MISSING or (v is None and nullable):
-        return
-    ok = _is_num(v) and (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi)
-    if not ok:
-        left, right = "(" if lo_open else "[", ")" if hi_open else "]"
-        rng = f"{left}{lo}, {hi}{right}" if hi != math.inf else (f"> {lo}" if lo_open else f">= {lo}")
-        raise ConfigError(key, f"expected a number {rng}{unit}{' or null' if nullable else ''}, got {v!r}")
-
-
-def _choice(cfg: Any, key: str, choices: Iterable[str], nullable: bool = False) -> None:
-    v = _get(cfg, key)
-    if v is _MISSING or (v is None and nullable):
-        return
-    choices = list(choices)
-    if v not in choices:
-        raise ConfigError(key, f"expected one of {choices}, got {v!r}")
+    return lookup(cfg, key, default)
 
 
 # "kind: expected ...", "CascadeConfig.objective='x': expected ...", "camera fx must ..."
@@ -126,84 +71,27 @@ def _build(key: str, node: Any, fn: Optional[Callable[[Any], Any]] = None) -> An
 
 
 # ---------------------------------------------------------------------------- checks
-def _objectives() -> List[str]:
-    try:
-        from ..model import objectives
-
-        for name in ("OBJECTIVES", "KNOWN_OBJECTIVES", "OBJECTIVE_NAMES"):
-            known = getattr(objectives, name, None)
-            if known:
-                return list(known)
-    except ImportError:
-        pass
-    return list(KNOWN_OBJECTIVES)
-
-
-def _forest_kinds() -> List[str]:
-    try:
-        from ..learners.forest import KINDS
-
-        return list(KINDS)
-    except ImportError:
-        return ["random", "extra"]
-
-
 def check_seed(cfg: Any, key: str = "seed") -> None:
-    # The dataset builder takes seeds in [0, 2**31); scikit-learn in [0, 2**32).
-    _int(cfg, key, 0, 2**31 - 1)
+    check({key: TRAIN["seed"]}, cfg)
 
 
 def check_learner(cfg: Any, prefix: str = "learner") -> None:
-    """Forest settings: counts and fractions in range."""
-    p = prefix
-    _int(cfg, f"{p}.n_trees", 1)
-    _int(cfg, f"{p}.max_depth", 1, nullable=True)
-    v = _get(cfg, f"{p}.min_samples_leaf")
-    if v is not _MISSING and not ((_is_int(v) and v >= 1) or (_is_num(v) and 0 < v <= 0.5 and not _is_int(v))):
-        raise ConfigError(f"{p}.min_samples_leaf", f"expected an integer >= 1 or a fraction in (0, 0.5], got {v!r}")
-    v = _get(cfg, f"{p}.min_samples_split")
-    if v is not _MISSING and not ((_is_int(v) and v >= 2) or (_is_num(v) and 0 < v <= 1 and not _is_int(v))):
-        raise ConfigError(f"{p}.min_samples_split", f"expected an integer >= 2 or a fraction in (0, 1], got {v!r}")
-    v = _get(cfg, f"{p}.max_features")
-    if v is not _MISSING and v is not None and not (
-        v in ("sqrt", "log2") or (_is_int(v) and v >= 1) or (_is_num(v) and 0 < v <= 1 and not _is_int(v))
-    ):
-        raise ConfigError(f"{p}.max_features",
-                          f"expected 'sqrt', 'log2', an integer >= 1, a fraction in (0, 1] or null, got {v!r}")
-    v = _get(cfg, f"{p}.max_samples")
-    if v is not _MISSING and v is not None and not (
-        (_is_int(v) and v >= 1) or (_is_num(v) and 0 < v <= 1 and not _is_int(v))
-    ):
-        raise ConfigError(f"{p}.max_samples", f"expected a fraction in (0, 1], an integer >= 1 or null, got {v!r}")
-    _choice(cfg, f"{p}.kind", _forest_kinds())
-    v = _get(cfg, f"{p}.n_jobs")
-    if v is not _MISSING and v is not None and (not _is_int(v) or v == 0):
-        raise ConfigError(f"{p}.n_jobs", f"expected a non-zero integer (-1 = all cores) or null, got {v!r}")
+    """Forest settings (`constraints.FOREST`): counts and fractions in range."""
+    node = _get(cfg, prefix, None)
+    if not isinstance(node, dict) or not str(node.get("_target_", "")).endswith("ForestLearner"):
+        return
+    check(FOREST, node, prefix)
+    forest_rules(node, prefix)
 
 
 def check_cascade(cfg: Any, prefix: str = "model.cascade") -> None:
-    """Objective, stage counts, feature count, probe radius, unary fraction."""
-    p = prefix
-    _choice(cfg, f"{p}.objective", _objectives())
-    counts = []
-    for k in ("root_stages", "torso_stages", "limb_stages"):
-        _int(cfg, f"{p}.{k}", 0)
-        v = _get(cfg, f"{p}.{k}")
-        counts.append(v if _is_int(v) else 0)
-    if _get(cfg, f"{p}.root_stages") is not _MISSING and sum(counts) == 0:
-        raise ConfigError(f"{p}.root_stages", "root_stages + torso_stages + limb_stages must be >= 1, got 0")
-    _int(cfg, f"{p}.n_features", 1)
-    _num(cfg, f"{p}.probe_radius", 0.0, 5.0, lo_open=True, unit=" metres")
-    _num(cfg, f"{p}.unary_fraction", 0.0, 1.0)
-    _int(cfg, f"{p}.seed", 0, 2**32 - 1, nullable=True)
-    if _get(cfg, f"{p}.state_update", None) == "oob":
-        target = str(_get(cfg, "learner._target_", ""))
-        bootstrap = _get(cfg, "learner.bootstrap", None)
-        kind = _get(cfg, "learner.kind", "random")
-        if not target.endswith("ForestLearner") or bootstrap is False or (kind == "extra" and not bootstrap):
-            raise ConfigError(f"{p}.state_update", "'oob' needs a bootstrap forest (learner: forest with "
-                              f"kind=random or bootstrap=true), got learner {target or '?'} kind={kind} "
-                              f"bootstrap={bootstrap}; set {p}.state_update=in_sample")
+    """Every `CascadeConfig` key (`constraints.CASCADE`), at least one stage, oob needs a bootstrap forest."""
+    node = _get(cfg, prefix, None)
+    if not isinstance(node, dict):
+        return
+    check(CASCADE, node, prefix)
+    cascade_rules(node, prefix)
+    oob_rule(node.get("state_update"), _get(cfg, "learner", {}), f"{prefix}.state_update")
 
 
 def _mocap_paths(cfg: Any) -> None:
@@ -243,8 +131,9 @@ def check_data(cfg: Any, prefix: str = "data") -> None:
             _mocap_paths(cfg)
         except ImportError:
             pass
-    _int(cfg, f"{prefix}.max_frames", 1, nullable=True)
-    _choice(cfg, f"{prefix}.protocol", PROTOCOLS, nullable=True)
+    node = _get(cfg, prefix, None)
+    if isinstance(node, dict):
+        check(DATA, node, prefix)
 
 
 def check_camera_body(cfg: Any) -> None:
@@ -255,12 +144,7 @@ def check_camera_body(cfg: Any) -> None:
 
 
 def check_trainer(cfg: Any) -> None:
-    _int(cfg, "trainer.max_stages", 0, nullable=True)
-    _int(cfg, "trainer.callbacks.model_checkpoint.every_n_stages", 1)
-    _int(cfg, "trainer.callbacks.early_stopping.patience", 1)
-    _num(cfg, "trainer.callbacks.early_stopping.min_delta", 0.0)
-    _int(cfg, "n_log_images", 0)
-    _int(cfg, "threads", 1, nullable=True)
+    check(TRAIN, cfg)
 
 
 def _thresholds(cfg: Any, key: str = "accuracy_thresholds_cm") -> None:
@@ -272,13 +156,6 @@ def _thresholds(cfg: Any, key: str = "accuracy_thresholds_cm") -> None:
             raise ConfigError(f"{key}.{k}", f"expected a number, got {t.get(k)!r}")
     if not (t["step"] > 0 and t["stop"] > t["start"] >= 0):
         raise ConfigError(key, f"expected 0 <= start < stop and step > 0, got {t}")
-
-
-def skeleton_signature() -> Dict[str, Any]:
-    """What identifies the skeleton a checkpoint belongs to: DOF, joint and bone names."""
-    from ..skeleton.definition import BONE_NAMES, DOF_NAMES, JOINT_NAMES
-
-    return {"dof_names": list(DOF_NAMES), "joint_names": list(JOINT_NAMES), "bone_names": list(BONE_NAMES)}
 
 
 def check_trainer_checkpoint(path: Any, key: str) -> Dict[str, Any]:
@@ -350,12 +227,7 @@ def validate_evaluate_config(cfg: DictConfig) -> Any:
     ck = _get(cfg, "checkpoint", None)
     if ck is None or OmegaConf.is_missing(cfg, "checkpoint"):
         raise ConfigError("checkpoint", "expected checkpoint=PATH (a model file or a last.ckpt)")
-    check_seed(cfg)
-    _choice(cfg, "split", SPLITS + ("all",))
-    _choice(cfg, "protocol", PROTOCOLS, nullable=True)
-    _int(cfg, "batch_size", 1, nullable=True)
-    _int(cfg, "n_images", 0)
-    _int(cfg, "threads", 1, nullable=True)
+    check(EVALUATE, cfg)
     _thresholds(cfg)
     model = check_model_file(ck, "checkpoint")
     if _get(cfg, "data", None) is not None:

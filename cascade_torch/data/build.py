@@ -40,7 +40,6 @@ and times.
 from __future__ import annotations
 
 import json
-import math
 import sys
 import time
 from collections import deque
@@ -64,6 +63,8 @@ from .sources import Clip, ClipSource, make_source
 __all__ = ["BuildConfigError", "build", "heights_above_floor", "place", "select_frames", "main"]
 
 from ..config import CONF_DIR as _CONF_DIR
+from ..config.constraints import DATA, TRAIN, check, check_value, split_fractions
+from ..config.defaults import data_defaults
 
 
 class BuildConfigError(ValueError):
@@ -182,88 +183,42 @@ def place(q: Tensor, height: Tensor, bones: Tensor, body: BodyModel, camera: Cam
 # ------------------------------------------------------------------ config
 
 
-def _pair(d: Mapping[str, Any], key: str, name: str, lo: float = -math.inf, hi: float = math.inf) -> Tuple[float, float]:
-    v = d.get(key)
-    try:
-        a, b = (float(x) for x in v)
-    except (TypeError, ValueError):
-        raise BuildConfigError(f"{name}: expected a pair [min, max], got {v!r}") from None
-    if not (lo <= a <= b <= hi):
-        raise BuildConfigError(f"{name}: expected {lo} <= min <= max <= {hi}, got [{a}, {b}]")
-    return a, b
+def _error(key: str, message: str) -> BuildConfigError:
+    return BuildConfigError(f"{key}: {message}")
 
 
 def _settings(cfg: DictConfig) -> Dict[str, Any]:
+    """The checked build settings (`config.constraints.DATA`); a key the data config lacks
+    takes its value from conf/data/procedural.yaml, which lists every key read here."""
     if "data" not in cfg or cfg.data is None:
         names = sorted(p.stem for p in (Path(_CONF_DIR) / "data").glob("*.yaml"))
         raise BuildConfigError(f"data: no data config; run with +data=NAME, NAME one of {names}")
     d = OmegaConf.to_container(cfg.data, resolve=True)
     if not isinstance(d, dict):
         raise BuildConfigError(f"data: expected a mapping, got {d!r}")
-    s: Dict[str, Any] = {}
     seed = cfg.get("seed", 0)
-    if not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < 2**31:
-        raise BuildConfigError(f"seed: expected an integer in [0, 2**31), got {seed!r}")
-    s["seed"] = seed
-    if d.get("output") in (None, ""):
-        raise BuildConfigError("data.output: expected the dataset folder to write, got null")
-    s["output"] = Path(str(d["output"])).expanduser()
-    mf = d.get("max_frames")
-    if mf is not None and (not isinstance(mf, int) or isinstance(mf, bool) or mf < 1):
-        raise BuildConfigError(f"data.max_frames: expected an integer >= 1 or null, got {mf!r}")
-    s["max_frames"] = mf
-    mm = d.get("min_joint_motion", 0.05)
-    if not isinstance(mm, (int, float)) or not 0 <= float(mm) < 2:
-        raise BuildConfigError(f"data.min_joint_motion: expected metres in [0, 2), got {mm!r}")
-    s["min_joint_motion"] = float(mm)
-    for key, default, lo in (("views_per_pose", 1, 1), ("batch_size", 64, 1)):
-        v = d.get(key, default)
-        if not isinstance(v, int) or isinstance(v, bool) or v < lo:
-            raise BuildConfigError(f"data.{key}: expected an integer >= {lo}, got {v!r}")
-        s[key] = v
-    fq = d.get("floor_quantile", 0.9)
-    if not isinstance(fq, (int, float)) or not 0 <= float(fq) <= 1:
-        raise BuildConfigError(f"data.floor_quantile: expected a number in [0, 1], got {fq!r}")
-    s["floor_quantile"] = float(fq)
-    sp = d.get("split") or {}
-    try:
-        fr = [float(sp.get(k, 0.0)) for k in ("train", "val", "test")]
-    except (TypeError, ValueError, AttributeError):
-        raise BuildConfigError(f"data.split: expected {{train, val, test}} fractions, got {sp!r}") from None
-    if any(f < 0 for f in fr) or sum(fr) <= 0:
-        raise BuildConfigError(f"data.split: fractions must be >= 0 with a positive sum, got {fr}")
-    s["fractions"] = fr
-    pl = d.get("placement") or {}
-    place_kw: Dict[str, Any] = {
-        "distance": _pair(pl, "distance", "data.placement.distance", 0.0, 100.0) if "distance" in pl else (1.5, 4.0),
-        "camera_height": (_pair(pl, "camera_height", "data.placement.camera_height", 0.0, 10.0)
-                          if "camera_height" in pl else (0.8, 1.1)),
-        "yaw_deg": (-180.0, 180.0) if pl.get("full_circle", False) else (
-            _pair(pl, "yaw_deg", "data.placement.yaw_deg", -180.0, 180.0) if "yaw_deg" in pl else (-45.0, 45.0)),
-        "lateral": float(pl.get("lateral", 1.0)),
-        "margin_px": float(pl.get("margin_px", 2.0)),
+    check_value("seed", seed, TRAIN["seed"], _error)
+    check_value("data.output", d.get("output"), DATA["output"], _error)
+    base = data_defaults()
+    pl = {**base["placement"], **(d.get("placement") or {})}
+    d = {**base, **d, "placement": pl, "split": d.get("split") or {}, "source": d.get("source")}
+    check(DATA, d, "data", _error)
+    s: Dict[str, Any] = {"seed": seed, "output": Path(str(d["output"])).expanduser()}
+    s["max_frames"] = d["max_frames"]
+    s["min_joint_motion"] = float(d["min_joint_motion"])
+    s["views_per_pose"], s["batch_size"] = d["views_per_pose"], d["batch_size"]
+    s["floor_quantile"] = float(d["floor_quantile"])
+    s["fractions"] = split_fractions(d["split"], "data.split", _error)
+    s["placement"] = {
+        "distance": tuple(float(x) for x in pl["distance"]),
+        "camera_height": tuple(float(x) for x in pl["camera_height"]),
+        "yaw_deg": (-180.0, 180.0) if pl["full_circle"] else tuple(float(x) for x in pl["yaw_deg"]),
+        "lateral": float(pl["lateral"]),
+        "margin_px": float(pl["margin_px"]),
     }
-    if not 0.0 <= place_kw["lateral"] <= 1.0:
-        raise BuildConfigError(f"data.placement.lateral: expected a fraction in [0, 1], got {place_kw['lateral']!r}")
-    if not 0.0 <= place_kw["margin_px"] < 100:
-        raise BuildConfigError(f"data.placement.margin_px: expected pixels in [0, 100), got {place_kw['margin_px']!r}")
-    s["placement"] = place_kw
-    s["source"] = d.get("source")
-    if not isinstance(s["source"], dict):
-        raise BuildConfigError(f"data.source: expected a mapping with kind: procedural|mocap, got {s['source']!r}")
+    s["source"] = d["source"]
     s["noise"] = d.get("noise")
-    th = d.get("threads", 1)
-    if th is not None and (not isinstance(th, int) or isinstance(th, bool) or th < 1):
-        raise BuildConfigError(f"data.threads: expected an integer >= 1 or null (torch's default), got {th!r}")
-    s["threads"] = th
-    wk = d.get("workers", 0)
-    if not isinstance(wk, int) or isinstance(wk, bool) or not 0 <= wk <= 64:
-        raise BuildConfigError(f"data.workers: expected an integer in [0, 64] (0: render in this process), got {wk!r}")
-    s["workers"] = wk
-    pf = d.get("prefetch", 1)
-    if not isinstance(pf, int) or isinstance(pf, bool) or not 0 <= pf <= 16:
-        raise BuildConfigError(f"data.prefetch: expected an integer in [0, 16] (clips read ahead), got {pf!r}")
-    s["prefetch"] = pf
+    s["threads"], s["workers"], s["prefetch"] = d["threads"], d["workers"], d["prefetch"]
     return s
 
 

@@ -17,12 +17,15 @@ scikit-learn's float64 comparison of a float32 input.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
 from torch import Tensor, nn
+
+from ..config.constraints import FLAT_FOREST, FOREST, check, check_value, forest_rules
+from ..config.defaults import learner_defaults
 
 __all__ = [
     "ForestError",
@@ -35,7 +38,6 @@ __all__ = [
     "block_leaf_ids_walk",
 ]
 
-KINDS = ("random", "extra")
 LEAF_DTYPES = {"float32": torch.float32, "float16": torch.float16}
 FLOAT16_MAX = 65504.0
 # Largest block depth chosen automatically: a block of k levels costs a
@@ -49,7 +51,7 @@ DEFAULT_MATMUL_MAX_ROWS = 256
 _BUFFERS = ("children_left", "children_right", "feature", "threshold", "node_count", "node_leaf", "leaf_node",
             "blk_feature", "blk_threshold", "blk_exit", "root_row", "root_feature", "root_threshold", "score",
             "tree_weight", "meta", "leaf_value")
-_STRATEGIES = ("auto", "matmul", "walk")
+_STRATEGIES: Tuple[str, ...] = FLAT_FOREST["strategy"][0].choices  # type: ignore[union-attr]
 
 
 class ForestError(ValueError):
@@ -413,11 +415,9 @@ class FlatForest(nn.Module):
         """
         super().__init__()
         dtype = _check_leaf_dtype(leaf_dtype)
-        _check_choice("strategy", strategy, _STRATEGIES)
-        _check_int("n_features", n_features, 1)
-        _check_int("matmul_max_rows", matmul_max_rows, 0)
-        if block_depth is not None:
-            _check_int("block_depth", block_depth, 1, 10)
+        for key, arg in (("strategy", strategy), ("n_features", n_features), ("matmul_max_rows", matmul_max_rows),
+                         ("block_depth", block_depth)):
+            _check(key, arg)
         trees = _as_trees(children_left, children_right, feature, threshold, value, int(n_features))
         layout = _build_layout(trees, block_depth, DEFAULT_MAX_BLOCK_DEPTH)
         self._set_buffers(layout, dtype, int(n_features))
@@ -440,8 +440,8 @@ class FlatForest(nn.Module):
 
     def _set_attributes(self, strategy: str, matmul_max_rows: int) -> None:
         """Plain int/str attributes (TorchScript constants of the forward) from the ``meta`` buffer."""
-        _check_choice("strategy", strategy, _STRATEGIES)
-        _check_int("matmul_max_rows", matmul_max_rows, 0)
+        _check("strategy", strategy)
+        _check("matmul_max_rows", matmul_max_rows)
         meta = [int(v) for v in self.meta.tolist()]
         self.n_features, self.out_dim, self.block_depth, self.n_steps, self.max_depth_ = meta
         self.n_trees = int(self.root_row.shape[0])
@@ -633,7 +633,7 @@ class FlatForest(nn.Module):
         if dropped.size:
             raise ForestError(f"mapping drops features the trees test: {dropped[:10].tolist()}")
         width = int(m.max()) + 1 if n_features is None else int(n_features)
-        _check_int("n_features", width, 1)
+        _check("n_features", width)
         if m.max() >= width:
             raise ForestError(f"mapping: new index {int(m.max())} >= n_features={width}")
         trees = self._trees_from_buffers()
@@ -739,24 +739,14 @@ def fit_forest(
         The fitted FlatForest (``forward`` (B, F) -> (B, D)), and with ``return_oob``
         the (N, D) float32 out-of-bag predictions.
     """
-    _check_choice("kind", kind, KINDS)
-    _check_int("n_trees", n_trees, 1)
-    if max_depth is not None:
-        _check_int("max_depth", max_depth, 1)
-    mf = _check_max_features(max_features)
-    msl = _check_min_samples_leaf(min_samples_leaf)
-    if bootstrap is not None and not isinstance(bootstrap, (bool, np.bool_)):
-        raise ForestError(f"bootstrap: expected True, False or None, got {bootstrap!r}")
-    use_bootstrap = (kind == "random") if bootstrap is None else bool(bootstrap)
-    ms = _check_max_samples(max_samples)
-    if ms is not None and not use_bootstrap:
-        raise ForestError(f"max_samples={max_samples!r} needs bootstrap=True (kind={kind!r}, bootstrap={bootstrap!r})")
-    if n_jobs is not None and (not isinstance(n_jobs, (int, np.integer)) or isinstance(n_jobs, bool) or n_jobs == 0):
-        raise ForestError(f"n_jobs: expected a non-zero int or None, got {n_jobs!r}")
-    _check_int("seed", seed, 0, 2**32 - 1)
+    params = dict(kind=kind, n_trees=n_trees, max_depth=max_depth, max_features=max_features,
+                  min_samples_leaf=min_samples_leaf, bootstrap=bootstrap, max_samples=max_samples, n_jobs=n_jobs,
+                  seed=seed, block_depth=block_depth)
+    check(FOREST, params, error=_error)
+    forest_rules(params, error=_error)
     _check_leaf_dtype(leaf_dtype)
-    if block_depth is not None:
-        _check_int("block_depth", block_depth, 1, 10)
+    mf, msl, ms = _native(max_features), _native(min_samples_leaf), _native(max_samples)
+    use_bootstrap = (kind == "random") if bootstrap is None else bool(bootstrap)
     x = _as_matrix("X", X)
     y = _as_matrix("Y", Y)
     if x.shape[0] != y.shape[0]:
@@ -818,38 +808,38 @@ def oob_predictions(estimator: Any, X: np.ndarray) -> np.ndarray:
     return total / count[:, None]
 
 
+def _default(name: str) -> Any:
+    """A field whose default is `learner.<name>` of conf/learner/forest.yaml."""
+    return field(default_factory=lambda: learner_defaults("forest")[name])
+
+
 @dataclass
 class ForestLearner:
     """Hydra-buildable learner (``_target_: cascade_torch.learners.forest.ForestLearner``).
 
     Fields are ``fit_forest``'s keywords; ``fit(X, Y)`` returns the StageRegressor.
+    Every default is the value in conf/learner/forest.yaml (the paper's 16 trees of
+    depth 15), so ``ForestLearner()`` is the learner of a plain ``python -m
+    cascade_torch.train``; the ranges are ``config.constraints.FOREST``.
     """
 
-    kind: str = "random"
-    n_trees: int = 16
-    max_depth: Optional[int] = 15
-    max_features: Union[float, int, str, None] = 1.0
-    min_samples_leaf: Union[int, float] = 1
-    bootstrap: Optional[bool] = None
-    max_samples: Union[float, int, None] = None
-    n_jobs: Optional[int] = 1
-    seed: int = 0
-    leaf_dtype: str = "float32"
-    block_depth: Optional[int] = None
+    kind: str = _default("kind")
+    n_trees: int = _default("n_trees")
+    max_depth: Optional[int] = _default("max_depth")
+    max_features: Union[float, int, str, None] = _default("max_features")
+    min_samples_leaf: Union[int, float] = _default("min_samples_leaf")
+    bootstrap: Optional[bool] = _default("bootstrap")
+    max_samples: Union[float, int, None] = _default("max_samples")
+    n_jobs: Optional[int] = _default("n_jobs")
+    seed: int = _default("seed")
+    leaf_dtype: str = _default("leaf_dtype")
+    block_depth: Optional[int] = _default("block_depth")
 
     def __post_init__(self) -> None:
         # validate eagerly so a bad config fails when it is built, not after hours of data prep
-        _check_choice("kind", self.kind, KINDS)
-        _check_int("n_trees", self.n_trees, 1)
-        if self.max_depth is not None:
-            _check_int("max_depth", self.max_depth, 1)
-        _check_max_features(self.max_features)
-        _check_min_samples_leaf(self.min_samples_leaf)
-        _check_max_samples(self.max_samples)
-        _check_int("seed", self.seed, 0, 2**32 - 1)
-        _check_leaf_dtype(self.leaf_dtype)
-        if self.block_depth is not None:
-            _check_int("block_depth", self.block_depth, 1, 10)
+        values = asdict(self)
+        check(FOREST, values, error=_error)
+        forest_rules(values, error=_error)
 
     def fit(self, X: Union[np.ndarray, Tensor], Y: Union[np.ndarray, Tensor], seed: Optional[int] = None
             ) -> FlatForest:
@@ -874,59 +864,29 @@ class ForestLearner:
 # --------------------------------------------------------------------------- validation
 
 
-def _check_int(key: str, value: Any, lo: Optional[int] = None, hi: Optional[int] = None) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise ForestError(f"{key}: expected an int, got {value!r}")
-    if (lo is not None and value < lo) or (hi is not None and value > hi):
-        rng = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
-        raise ForestError(f"{key}: expected an int {rng}, got {value!r}")
-    return int(value)
+def _error(key: str, message: str) -> ForestError:
+    return ForestError(f"{key}: {message}")
 
 
-def _check_choice(key: str, value: Any, choices: Tuple[str, ...]) -> str:
-    if value not in choices:
-        raise ForestError(f"{key}: expected one of {list(choices)}, got {value!r}")
+def _check(key: str, value: Any) -> Any:
+    """`value` of FlatForest argument `key` if `config.constraints.FLAT_FOREST` accepts it, else ForestError."""
+    return check_value(key, value, FLAT_FOREST[key], _error)
+
+
+def _native(value: Any) -> Any:
+    """A NumPy scalar as the Python int / float scikit-learn is documented with."""
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value)
     return value
 
 
 def _check_leaf_dtype(value: Any) -> torch.dtype:
-    if isinstance(value, str) and value in LEAF_DTYPES:
-        return LEAF_DTYPES[value]
     if value in (torch.float32, torch.float16):
         return value
-    raise ForestError(f"leaf_dtype: expected torch.float32, torch.float16, 'float32' or 'float16', got {value!r}")
-
-
-def _check_max_features(value: Any) -> Union[float, int, str, None]:
-    if value is None or value in ("sqrt", "log2"):
-        return value
-    if isinstance(value, bool):
-        raise ForestError(f"max_features: expected a fraction in (0, 1], an int >= 1, 'sqrt', 'log2' or None, "
-                          f"got {value!r}")
-    if isinstance(value, (int, np.integer)):
-        return _check_int("max_features", value, 1)
-    if isinstance(value, (float, np.floating)) and 0.0 < value <= 1.0:
-        return float(value)
-    raise ForestError(f"max_features: expected a fraction in (0, 1], an int >= 1, 'sqrt', 'log2' or None, "
-                      f"got {value!r}")
-
-
-def _check_min_samples_leaf(value: Any) -> Union[int, float]:
-    if isinstance(value, (float, np.floating)) and not isinstance(value, bool):
-        if 0.0 < value <= 0.5:
-            return float(value)
-        raise ForestError(f"min_samples_leaf: expected an int >= 1 or a fraction in (0, 0.5], got {value!r}")
-    return _check_int("min_samples_leaf", value, 1)
-
-
-def _check_max_samples(value: Any) -> Union[float, int, None]:
-    if value is None:
-        return None
-    if isinstance(value, (float, np.floating)) and not isinstance(value, bool):
-        if 0.0 < value <= 1.0:
-            return float(value)
-        raise ForestError(f"max_samples: expected a fraction in (0, 1], an int >= 1 or None, got {value!r}")
-    return _check_int("max_samples", value, 1)
+    check_value("leaf_dtype", value, FOREST["leaf_dtype"], _error)
+    return LEAF_DTYPES[value]
 
 
 def _as_matrix(key: str, a: Union[np.ndarray, Tensor]) -> np.ndarray:

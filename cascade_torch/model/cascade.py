@@ -37,7 +37,6 @@ Checkpoints (`save` / `load`) are a safetensors file: tensors plus a JSON header
 import dataclasses
 import hashlib
 import json
-import math
 import os
 import time
 from dataclasses import dataclass
@@ -51,9 +50,11 @@ from .features import (FEATURE_MODES, CompactDepth, DepthSource, FeatureSpec, _i
                        features_from_image, probe_matrix, sample_features, source_len, source_select)
 from .init import (DEFAULT_ROOT, fit_root_offset, foreground_points, mean_shift, pose_from_mode, root_mode)
 from ..evaluation.metrics import exact_mean, group_errors_cm
-from .objectives import (FEATURE_FRAMES, GN_PRIORS, OBJECTIVES, PRECONDITIONERS, TARGETS, Objective, line_search,
-                         make_objective, root_feature_frames, root_frame_from_joints, step_loss)
+from .objectives import (FEATURE_FRAMES, OBJECTIVES, Objective, line_search, make_objective, root_feature_frames,
+                         root_frame_from_joints, step_loss)
 from ..skeleton.definition import Skeleton
+from ..config.constraints import CASCADE, ConfigError, cascade_rules, check
+from ..config.defaults import cascade_defaults
 
 FORMAT = "cascade_torch.cascade"
 FORMAT_VERSION = 1
@@ -64,10 +65,47 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be loaded here (wrong format, other skeleton, bad tensors)."""
 
 
+# Header entries that version-1 files written by older code lack, with the value that
+# code used for them. A model must predict as it was trained, so a missing entry takes
+# the value of its time, never today's default (conf/model/cascade.yaml may change).
+HEADER_V1_MIGRATION: Dict[str, Any] = {
+    "config.feature_frame": "joint",  # before feature_frame: probes moved with their joint's transform
+    "stages.feature_mode": "depth_difference",  # before feature_mode: the paper's Eq. 6 features
+    "stages.feature_clip": 0.5,  # before feature_clip: (unused by depth_difference) the first clamp
+}
+_INIT_KEYS: Dict[str, str] = {"bandwidth": "init_bandwidth", "iters": "init_iters", "stride": "init_stride",
+                              "n_points": "init_points"}
+
+
+def migrate_header(header: Dict[str, Any]) -> Dict[str, Any]:
+    """A copy of a version-1 checkpoint header with every entry of `HEADER_V1_MIGRATION` present."""
+    out = dict(header)
+    out["config"] = dict(header.get("config") or {})
+    out["stages"] = [dict(st) for st in header.get("stages", [])]
+    for path, value in HEADER_V1_MIGRATION.items():
+        where, key = path.split(".")
+        for entry in ([out["config"]] if where == "config" else out["stages"]):
+            entry.setdefault(key, value)
+    return out
+
+
 # ------------------------------------------------------------------------- config
+def _default(name: str) -> Any:
+    """A field whose default is `model.cascade.<name>` of the default train config (conf/)."""
+    return dataclasses.field(default_factory=lambda: cascade_defaults()[name])
+
+
+def _config_error(key: str, message: str) -> ConfigError:
+    return ConfigError(f"CascadeConfig.{key}", message)
+
+
 @dataclass
 class CascadeConfig:
     """Settings of the cascade and its training (Hydra: `_target_: cascade_torch.model.cascade.CascadeConfig`).
+
+    Every default is the value in conf/model/cascade.yaml (and its default stage
+    preset, conf/model/stages/s5_10_5.yaml): `CascadeConfig()` is the cascade of a
+    plain `python -m cascade_torch.train`. The ranges are `config.constraints.CASCADE`.
 
     Attributes:
         objective: "pose_gradient" (paper), "joint_position" or "euler".
@@ -125,37 +163,37 @@ class CascadeConfig:
         seed: seeds every stage's feature sampling, subsampling and learner.
     """
 
-    objective: str = "pose_gradient"
-    root_stages: int = 5
-    torso_stages: int = 10
-    limb_stages: int = 5
-    n_features: int = 400
-    probe_radius: float = 0.1
-    unary_fraction: float = 0.5
-    feature_mode: str = "relative"
-    feature_frame: str = "joint"
-    feature_clip: float = 0.5
-    precondition: str = "gauss_newton"
-    target: str = "stage"
-    max_train_samples: Optional[int] = None
-    line_search_loss: str = "full"
-    gn_damping: float = 0.01
-    gn_iters: int = 5
-    gn_prior: str = "zero"
-    line_search_beta0: float = 1.0
-    line_search_rel_tol: float = 1e-3
-    init_bandwidth: float = 0.1
-    init_iters: int = 10
-    init_stride: int = 4
-    init_points: int = 256
-    init_depth_offset: float = 0.1
-    init_height_offset: float = 0.14
-    learn_root_offset: bool = True
-    init_pose: str = "mean"
-    init_noise: Tuple[float, float, float] = (0.05, 0.1, 0.15)
-    target_weight: str = "joint_metric"
-    state_update: str = "in_sample"
-    seed: int = 0
+    objective: str = _default("objective")
+    root_stages: int = _default("root_stages")
+    torso_stages: int = _default("torso_stages")
+    limb_stages: int = _default("limb_stages")
+    n_features: int = _default("n_features")
+    probe_radius: float = _default("probe_radius")
+    unary_fraction: float = _default("unary_fraction")
+    feature_mode: str = _default("feature_mode")
+    feature_frame: str = _default("feature_frame")
+    feature_clip: float = _default("feature_clip")
+    precondition: str = _default("precondition")
+    target: str = _default("target")
+    max_train_samples: Optional[int] = _default("max_train_samples")
+    line_search_loss: str = _default("line_search_loss")
+    gn_damping: float = _default("gn_damping")
+    gn_iters: int = _default("gn_iters")
+    gn_prior: str = _default("gn_prior")
+    line_search_beta0: float = _default("line_search_beta0")
+    line_search_rel_tol: float = _default("line_search_rel_tol")
+    init_bandwidth: float = _default("init_bandwidth")
+    init_iters: int = _default("init_iters")
+    init_stride: int = _default("init_stride")
+    init_points: int = _default("init_points")
+    init_depth_offset: float = _default("init_depth_offset")
+    init_height_offset: float = _default("init_height_offset")
+    learn_root_offset: bool = _default("learn_root_offset")
+    init_pose: str = _default("init_pose")
+    init_noise: Tuple[float, float, float] = _default("init_noise")
+    target_weight: str = _default("target_weight")
+    state_update: str = _default("state_update")
+    seed: int = _default("seed")
 
     def __post_init__(self) -> None:
         if not isinstance(self.init_noise, (str, bytes)) and hasattr(self.init_noise, "__iter__"):
@@ -163,65 +201,10 @@ class CascadeConfig:
         self.validate()
 
     def validate(self) -> None:
-        """Raise ValueError naming the first bad key."""
-
-        def bad(key: str, expected: str) -> None:
-            raise ValueError(f"CascadeConfig.{key}={getattr(self, key)!r}: expected {expected}")
-
-        if self.objective not in OBJECTIVES:
-            bad("objective", f"one of {list(OBJECTIVES)}")
-        if self.precondition not in PRECONDITIONERS:
-            bad("precondition", f"one of {list(PRECONDITIONERS)}")
-        if self.target not in TARGETS:
-            bad("target", f"one of {list(TARGETS)}")
-        if self.gn_prior not in GN_PRIORS:
-            bad("gn_prior", f"one of {list(GN_PRIORS)}")
-        if self.init_pose not in ("a_pose", "mean", "perturbed"):
-            bad("init_pose", "'a_pose', 'mean' or 'perturbed'")
-        noise = self.init_noise
-        if isinstance(noise, (str, bytes)) or not hasattr(noise, "__len__") or len(noise) != 3 or not all(
-                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0
-                for v in noise):
-            bad("init_noise", "three finite numbers >= 0 (root metres, root radians, joint radians)")
-        if self.feature_mode not in FEATURE_MODES:
-            bad("feature_mode", f"one of {list(FEATURE_MODES)}")
-        if self.feature_frame not in FEATURE_FRAMES:
-            bad("feature_frame", f"one of {list(FEATURE_FRAMES)}")
-        if self.target_weight not in ("none", "joint_metric"):
-            bad("target_weight", "'none' or 'joint_metric'")
-        if self.state_update not in ("in_sample", "oob"):
-            bad("state_update", "'in_sample' or 'oob'")
-        if self.line_search_loss not in ("full", "stage"):
-            bad("line_search_loss", "'full' or 'stage'")
-        for k in ("root_stages", "torso_stages", "limb_stages"):
-            v = getattr(self, k)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                bad(k, "an integer >= 0")
-        if self.root_stages + self.torso_stages + self.limb_stages == 0:
-            bad("root_stages", "at least one stage in total (root + torso + limb stages >= 1)")
-        for k, lo in (("n_features", 1), ("gn_iters", 1), ("init_iters", 0), ("init_stride", 1), ("init_points", 1)):
-            v = getattr(self, k)
-            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-                bad(k, f"an integer >= {lo}")
-        if self.max_train_samples is not None and (isinstance(self.max_train_samples, bool) or
-                                                   not isinstance(self.max_train_samples, int) or
-                                                   self.max_train_samples < 1):
-            bad("max_train_samples", "null or an integer >= 1")
-        for k in ("probe_radius", "line_search_beta0", "line_search_rel_tol", "init_bandwidth", "feature_clip"):
-            v = getattr(self, k)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                bad(k, "a finite number > 0")
-        if isinstance(self.gn_damping, bool) or not isinstance(self.gn_damping, (int, float)) or \
-                not self.gn_damping >= 0:
-            bad("gn_damping", "a number >= 0")
-        if not isinstance(self.unary_fraction, (int, float)) or not 0.0 <= self.unary_fraction <= 1.0:
-            bad("unary_fraction", "a number in [0, 1]")
-        for k in ("init_depth_offset", "init_height_offset"):
-            v = getattr(self, k)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                bad(k, "a finite number (metres)")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**32:
-            bad("seed", "an integer in [0, 2**32)")
+        """Raise `ConfigError` (a ValueError) naming the first bad key (`config.constraints.CASCADE`)."""
+        values = dataclasses.asdict(self)
+        check(CASCADE, values, error=_config_error)
+        cascade_rules(values, error=_config_error)
 
     def stage_groups(self) -> List[str]:
         """Group of every stage in Algorithm 2's order; limbs interleaved per round."""
@@ -412,6 +395,10 @@ class CascadedPoseRegressor(nn.Module):
         init: dict with `bandwidth`, `iters`, `stride`, `n_points`.
         config: the `CascadeConfig` dict (stored in checkpoints); its `feature_frame`
             says how the stages index their features.
+
+    What is not given (objective, init entries, root_offset, config's feature_frame)
+    is the `CascadeConfig` default (conf/model/cascade.yaml); a checkpoint always gives
+    all of them (`from_parts` fills those an older file lacks, see `migrate_header`).
     """
 
     objective: str
@@ -427,13 +414,11 @@ class CascadedPoseRegressor(nn.Module):
     j_root: int
     j_ub: int
 
-    def __init__(self, camera: Any, objective: str = "pose_gradient", skeleton: Optional[Skeleton] = None,
+    def __init__(self, camera: Any, objective: Optional[str] = None, skeleton: Optional[Skeleton] = None,
                  bones: Optional[Tensor] = None, root_offset: Optional[Tensor] = None,
                  init: Optional[Dict[str, Any]] = None, config: Optional[Dict[str, Any]] = None,
                  init_q: Optional[Tensor] = None) -> None:
         super().__init__()
-        if objective not in OBJECTIVES:
-            raise ValueError(f"objective must be one of {list(OBJECTIVES)}, got {objective!r}")
         self.skeleton = skeleton if skeleton is not None else Skeleton.default()
         intr, H, W = _intrinsics(camera)
         self.camera_dict = {k: float(getattr(camera, k)) for k in ("fx", "fy", "cx", "cy")}
@@ -441,14 +426,22 @@ class CascadedPoseRegressor(nn.Module):
                                 far=float(getattr(camera, "far", 4.5)))
         self.height, self.width = H, W
         self.objective = objective
-        ini = {"bandwidth": 0.1, "iters": 10, "stride": 4, "n_points": 256}
-        ini.update(init or {})
+        missing = (objective is None or root_offset is None or "feature_frame" not in (config or {})
+                   or not set(_INIT_KEYS) <= set(init or {}))
+        d = cascade_defaults() if missing else {}  # the one source: conf/model/cascade.yaml
+        objective = d["objective"] if objective is None else objective
+        ini = {**{k: d[f] for k, f in _INIT_KEYS.items() if f in d}, **(init or {})}
+        if root_offset is None:
+            root_offset = torch.tensor([0.0, d["init_height_offset"], d["init_depth_offset"]])
+        config = {**({"feature_frame": d["feature_frame"]} if "feature_frame" in d else {}), **(config or {})}
+        if objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {list(OBJECTIVES)}, got {objective!r}")
         self.init_bandwidth = float(ini["bandwidth"])
         self.init_iters = int(ini["iters"])
         self.init_stride = int(ini["stride"])
         self.init_points = int(ini["n_points"])
-        self.config_dict: Dict[str, Any] = dict(config or {})
-        self.feature_frame = str(self.config_dict.get("feature_frame", "joint"))
+        self.config_dict: Dict[str, Any] = dict(config)
+        self.feature_frame = str(self.config_dict["feature_frame"])
         if self.feature_frame not in FEATURE_FRAMES:
             raise ValueError(f"feature_frame must be one of {list(FEATURE_FRAMES)}, got {self.feature_frame!r}")
         names = self.skeleton.joint_names
@@ -460,7 +453,7 @@ class CascadedPoseRegressor(nn.Module):
         # the initial pose's joint angles (root translation and rotation are ignored)
         ip = self.skeleton.a_pose() if init_q is None else torch.as_tensor(init_q, dtype=torch.float32)
         self.register_buffer("a_pose", ip.clone())
-        off = torch.tensor([0.0, 0.14, 0.1]) if root_offset is None else torch.as_tensor(root_offset).float()
+        off = torch.as_tensor(root_offset).float()
         self.register_buffer("root_offset", off.clone())
         self.register_buffer("default_root", torch.tensor(DEFAULT_ROOT))
         self.stages = nn.ModuleList()
@@ -572,6 +565,7 @@ class CascadedPoseRegressor(nn.Module):
         if header.get("format") != FORMAT or header.get("version") != FORMAT_VERSION:
             raise CheckpointError(f"not a {FORMAT} v{FORMAT_VERSION} checkpoint: format "
                                   f"{header.get('format')!r} version {header.get('version')!r}")
+        header = migrate_header(header)
         skel = skeleton if skeleton is not None else Skeleton.default()
         want = {"dof_names": skel.dof_names, "joint_names": skel.joint_names, "bone_names": skel.bone_names}
         for k, v in want.items():
@@ -582,7 +576,7 @@ class CascadedPoseRegressor(nn.Module):
         try:
             model = cls(SimpleNamespace(**header["camera"]), header["objective"], skel,
                         bones=tensors["default_bones"], root_offset=tensors["root_offset"], init=header["init"],
-                        config=header.get("config", {}), init_q=tensors.get("init_q"))
+                        config=header["config"], init_q=tensors.get("init_q"))
             for st in header["stages"]:
                 i = st["index"]
                 pre = f"stages.{i}."
@@ -592,8 +586,8 @@ class CascadedPoseRegressor(nn.Module):
                         if k.startswith(pre + "regressor.")}
                 reg = _build_regressor(st["regressor"], st.get("regressor_meta", {}), regt)
                 model.stages.append(Stage(st["group"], tensors[pre + "dofs"], spec, reg,
-                                          float(tensors[pre + "beta"]), st.get("feature_mode", "depth_difference"),
-                                          float(st.get("feature_clip", 0.5))))
+                                          float(tensors[pre + "beta"]), st["feature_mode"],
+                                          float(st["feature_clip"])))
         except KeyError as e:
             raise CheckpointError(f"checkpoint is missing entry {e}") from None
         return model

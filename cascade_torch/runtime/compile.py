@@ -863,10 +863,11 @@ class FastCascade(nn.Module):
         self.stages = nn.ModuleList()
         self.height = 0
         self.width = 0
-        self.init_bandwidth = 0.15
-        self.init_iters = 10
-        self.init_stride = 2
-        self.init_points = 1024
+        # placeholders of the TorchScript attributes: from_model copies the model's values
+        self.init_bandwidth = 0.0
+        self.init_iters = 0
+        self.init_stride = 0
+        self.init_points = 0
         self.n_dof = 38
         self.n_bones = 24
         self.n_joints = 24
@@ -896,7 +897,7 @@ class FastCascade(nn.Module):
             RuntimeBuildError: joint_position models (their state is not q) or an unknown
             regressor type.
         """
-        if getattr(model, "objective", "pose_gradient") == "joint_position":
+        if model.objective == "joint_position":
             raise RuntimeBuildError("the joint_position objective's state is joint positions, not q; FastCascade "
                                     "supports pose_gradient and euler models (export scripts the eager model "
                                     "for joint_position)")
@@ -948,7 +949,7 @@ class FastCascade(nn.Module):
             anchors = sorted(set(st.joint_a[used].tolist()) | set(st.joint_b[used].tolist()))
             reads = _stage_reads(skel, anchors)
             writes = set(st.dofs.tolist())
-            mode = (int(getattr(st, "feature_mode", 0)), float(getattr(st, "feature_clip", 0.5)))
+            mode = (int(st.feature_mode), float(st.feature_clip))
             info.append({"stage": st, "trees": trees, "used": used, "anchors": anchors, "reads": reads,
                          "writes": writes, "linear": trees is None, "mode": mode})
         if fuse:
@@ -970,7 +971,7 @@ class FastCascade(nn.Module):
                      "fused_from": [g for g in groups]}
         for g in groups:
             self.stages.append(self._build_stage([info[j] for j in g], skel, K4, small_batch, block_depth,
-                                                 getattr(model, "feature_frame", "joint") == "root"))
+                                                 model.feature_frame == "root"))
         return self
 
     @torch.jit.unused

@@ -19,7 +19,7 @@ human joint limits. The root uses yaw (y) outermost, so its singularity is at
 import functools
 import math
 from concurrent.futures import ThreadPoolExecutor
-from typing import Dict, List, Optional, Tuple
+from typing import Any, Dict, List, Optional, Tuple
 
 import torch
 from torch import Tensor, nn
@@ -142,6 +142,11 @@ GROUP_JOINTS: Dict[str, List[str]] = {
 
 # Poses per parallel part of a Jacobian batch (smaller batches run on one thread).
 PARALLEL_MIN_POSES = 16384
+
+
+def skeleton_signature() -> Dict[str, Any]:
+    """What identifies the skeleton a checkpoint belongs to: DOF, joint and bone names."""
+    return {"dof_names": list(DOF_NAMES), "joint_names": list(JOINT_NAMES), "bone_names": list(BONE_NAMES)}
 
 
 @functools.lru_cache(maxsize=None)

@@ -32,9 +32,13 @@ def synthetic_model(root_stages: int = 5, torso_stages: int = 10, limb_stages: i
     from ..skeleton.definition import Skeleton
 
     skel = Skeleton.default()
+    # The light initialisation (stride 4, 256 points) every timing of the synthetic model was made with.
     cfg = CascadeConfig(objective=objective, root_stages=root_stages, torso_stages=torso_stages,
-                        limb_stages=limb_stages, n_features=n_features, seed=seed)
-    model = CascadedPoseRegressor(Camera.kinect_v2(), objective, skel,
+                        limb_stages=limb_stages, n_features=n_features, seed=seed, init_bandwidth=0.1, init_stride=4,
+                        init_points=256)
+    init = {"bandwidth": cfg.init_bandwidth, "iters": cfg.init_iters, "stride": cfg.init_stride,
+            "n_points": cfg.init_points}
+    model = CascadedPoseRegressor(Camera.kinect_v2(), objective, skel, init=init,
                                   config=dict(cfg.to_dict(), synthetic="random forests for timing only"))
     rng = np.random.default_rng(seed)
     cache: Dict[int, Any] = {}

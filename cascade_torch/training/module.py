@@ -323,7 +323,7 @@ def load_model(path: PathLike):
     if not p.is_file():
         raise FileNotFoundError(f"checkpoint {str(p)!r} does not exist")
     if _is_trainer_checkpoint(p):
-        from ..config.validate import skeleton_signature
+        from ..skeleton.definition import skeleton_signature
         from .trainer import load_checkpoint
 
         ckpt = load_checkpoint(p)
@@ -539,7 +539,7 @@ class CascadeModule:
 
     @staticmethod
     def skeleton_signature() -> Dict[str, Any]:
-        from ..config.validate import skeleton_signature
+        from ..skeleton.definition import skeleton_signature
 
         return skeleton_signature()
 

@@ -70,9 +70,27 @@ def _flat(d: Any, prefix: str = "") -> Dict[str, Any]:
     return out
 
 
+# Keys added to conf/ after runs were checkpointed without them, with the value those runs
+# computed with (the code's default then): a checkpoint lacking one resumes as if it had it.
+ADDED_KEYS: Dict[str, Any] = {
+    "model.cascade.feature_mode": "relative",
+    "model.cascade.feature_clip": 0.5,
+    "model.cascade.target": "stage",
+    "model.cascade.line_search_loss": "full",
+    "model.cascade.init_height_offset": 0.14,
+    "model.cascade.init_depth_offset": 0.1,
+    "learner.block_depth": None,
+}
+
+
 def _config_diff(a: Mapping[str, Any], b: Mapping[str, Any]) -> List[str]:
-    """Dotted keys whose values differ between two resolved configs, ignoring run-only keys."""
+    """Dotted keys whose values differ between two resolved configs, ignoring run-only keys.
+
+    `a` is the older config: a key of `ADDED_KEYS` it lacks counts as its listed value.
+    """
     fa = {k: v for k, v in _flat(a).items() if k.split(".")[0] not in _RESUME_FREE}
+    fb_keys = _flat(b)
+    fa.update({k: v for k, v in ADDED_KEYS.items() if k not in fa and k in fb_keys})
     fb = {k: v for k, v in _flat(b).items() if k.split(".")[0] not in _RESUME_FREE}
     return sorted(k for k in set(fa) | set(fb) if fa.get(k) != fb.get(k))
 

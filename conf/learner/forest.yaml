@@ -18,5 +18,7 @@ max_samples: null
 n_jobs: -1
 # Leaf values stored as float32 or float16 (half the model size).
 leaf_dtype: float32
+# Levels per block step of the flat forest's traversal (null: chosen from the depth).
+block_depth: null
 # The fitter seeds every stage's forest from (seed, stage); this is only the fallback.
 seed: ${seed}

@@ -21,6 +21,11 @@ cascade:
   # validation error after 29 of 35 stages.
   feature_frame: joint
   unary_fraction: 0.5
+  # Probe depth relative to the probe ("relative", model.features.combine_probes) or the
+  # paper's difference of two probe depths ("depth_difference", Eq. 6); relative features
+  # are clamped to +-feature_clip metres.
+  feature_mode: relative
+  feature_clip: 0.5
   # "gauss_newton" (per-frame damped Gauss-Newton step: better conditioned, measured
   # best), "jacobi", or "none" (the raw gradient of Eq. 3, the paper verbatim).
   precondition: gauss_newton
@@ -31,6 +36,11 @@ cascade:
   # What that damping pulls towards: "zero" (Levenberg-Marquardt) or "truth" (q* - q of
   # the stage's DOF, which fixes the twists the joints cannot see, e.g. of a straight arm).
   gn_prior: zero
+  # Ground truth of the pose-gradient target: "stage" (the stage's own q^{s,*} of
+  # Algorithm 1, line 3) or "full"; the line search minimises Eq. 4 against the true
+  # joints ("full": the training loss never increases) or the stage's ground truth ("stage").
+  target: stage
+  line_search_loss: full
   # "joint_metric": scale each target column by how far a unit of its DOF moves the
   # joints before fitting (measured: 12.3 -> 10.9 cm pose_gradient, 8.0 cm euler on the
   # shared mocap at 2/3/2 stages); "none": raw units, the paper verbatim.
@@ -54,6 +64,10 @@ cascade:
   # joint radians), for `infer tracking=true init_model=SINGLE_FRAME_MODEL`.
   init_pose: mean
   init_noise: [0.05, 0.1, 0.15]
+  # Root offset from the mean-shift mode (metres up, metres deeper), used unless
+  # learn_root_offset replaces it by the training set's mean of q*_root - mode.
+  init_height_offset: 0.14
+  init_depth_offset: 0.1
   learn_root_offset: true
   seed: ${seed}
 
