@@ -19,6 +19,8 @@ import numbers
 from dataclasses import dataclass
 from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple, Union
 
+import torch
+
 from ..model.features import FEATURE_MODES
 from ..model.objectives import FEATURE_FRAMES, GN_PRIORS, OBJECTIVES, PRECONDITIONERS, TARGETS
 
@@ -331,7 +333,7 @@ FOREST: Dict[str, Constraint] = {
     "max_samples": (Real(0.0, 1.0, "right", fraction=True), Int(1), None),
     "n_jobs": (Int(nonzero=True, note=" (-1 = all cores)"), None),
     "seed": (SEED_32,),
-    "leaf_dtype": (Options(LEAF_DTYPE_NAMES),),
+    "leaf_dtype": (Options(LEAF_DTYPE_NAMES + (torch.float32, torch.float16)),),
     "block_depth": (Int(1, 10), None),
 }
 """`learner` (conf/learner/forest*.yaml) / `ForestLearner` / `fit_forest`."""

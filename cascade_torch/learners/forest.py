@@ -715,6 +715,11 @@ def fit_forest(
 ) -> Union[FlatForest, Tuple[FlatForest, Tensor]]:
     """Fit scikit-learn's multi-output forest and convert it to a ``FlatForest``.
 
+    A thin wrapper of scikit-learn: its defaults are scikit-learn's own (all features,
+    leaves of one sample), so that it fits what the same call of the estimator fits.
+    The cascade's learner is ``ForestLearner``, whose defaults are conf/learner/forest.yaml.
+    The ranges of every argument are ``config.constraints.FOREST``.
+
     Args:
         X: (N, F) float32 features (finite).
         Y: (N, D) float32 targets (finite).
@@ -883,10 +888,8 @@ def _native(value: Any) -> Any:
 
 
 def _check_leaf_dtype(value: Any) -> torch.dtype:
-    if value in (torch.float32, torch.float16):
-        return value
     check_value("leaf_dtype", value, FOREST["leaf_dtype"], _error)
-    return LEAF_DTYPES[value]
+    return LEAF_DTYPES.get(value, value) if isinstance(value, str) else value
 
 
 def _as_matrix(key: str, a: Union[np.ndarray, Tensor]) -> np.ndarray:

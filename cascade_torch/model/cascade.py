@@ -65,13 +65,13 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be loaded here (wrong format, other skeleton, bad tensors)."""
 
 
-# Header entries that version-1 files written by older code lack, with the value that
-# code used for them. A model must predict as it was trained, so a missing entry takes
-# the value of its time, never today's default (conf/model/cascade.yaml may change).
+# Header entries that version-1 files written by older code may lack, with the value the
+# loader has always given such files. A model must predict as it was trained, so a
+# missing entry takes the value of its time, never today's default (conf/ may change).
 HEADER_V1_MIGRATION: Dict[str, Any] = {
-    "config.feature_frame": "joint",  # before feature_frame: probes moved with their joint's transform
-    "stages.feature_mode": "depth_difference",  # before feature_mode: the paper's Eq. 6 features
-    "stages.feature_clip": 0.5,  # before feature_clip: (unused by depth_difference) the first clamp
+    "config.feature_frame": "joint",  # files from before feature_frame: probes follow their joint
+    "stages.feature_mode": "depth_difference",  # files from before feature_mode: Eq. 6 features
+    "stages.feature_clip": 0.5,  # files from before feature_clip
 }
 _INIT_KEYS: Dict[str, str] = {"bandwidth": "init_bandwidth", "iters": "init_iters", "stride": "init_stride",
                               "n_points": "init_points"}
