@@ -67,5 +67,6 @@ def learner_defaults(option: str = "forest") -> Dict[str, Any]:
 
 
 def data_defaults() -> Dict[str, Any]:
-    """`data` of the default `train` config (conf/data/procedural.yaml: every key the builder reads)."""
+    """`data` of the default `train` config: conf/data/procedural.yaml on conf/data_common/default.yaml,
+    which holds every key the builder reads."""
     return node_defaults("data")

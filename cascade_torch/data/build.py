@@ -189,7 +189,8 @@ def _error(key: str, message: str) -> BuildConfigError:
 
 def _settings(cfg: DictConfig) -> Dict[str, Any]:
     """The checked build settings (`config.constraints.DATA`); a key the data config lacks
-    takes its value from conf/data/procedural.yaml, which lists every key read here."""
+    takes its value from conf/data_common/default.yaml (through the default data option),
+    which lists every key read here."""
     if "data" not in cfg or cfg.data is None:
         names = sorted(p.stem for p in (Path(_CONF_DIR) / "data").glob("*.yaml"))
         raise BuildConfigError(f"data: no data config; run with +data=NAME, NAME one of {names}")

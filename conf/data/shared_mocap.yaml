@@ -4,42 +4,14 @@
 # About 42 K frames at 30 fps, 26.5 K poses after near-duplicate removal (5 cm), one view
 # each: a full build takes a few minutes on 2 cores. Training sets of 200 K frames raise
 # data.views_per_pose (each view has its own body shape and placement).
+# Every other key (and its default) is in conf/data_common/default.yaml.
+defaults:
+  - /data_common/default@_here_
+  - _self_
+
 name: shared_mocap
 source:
   kind: mocap
   root: null                    # null: $CASCADE_MOCAP_DIR, else <repo>/../shared/data
   paths: [cmu, cmu_bvh, bandai1]  # files or folders (recursive) under root
   fps: 30                       # every clip is resampled to this rate
-# Dataset folder (relative paths: to the working directory).
-output: outputs/data/${data.name}
-# Stop after this many frames (views included); null: all clips.
-max_frames: null
-# Keep a frame only if some joint moved at least this far (metres) since the last kept one.
-min_joint_motion: 0.05
-# Renders of every kept pose, each with its own body shape and placement.
-views_per_pose: 1
-# Mocap only: floor = this quantile of the lowest foot point over a clip.
-floor_quantile: 0.9
-# Frames per render batch.
-batch_size: 64
-# torch threads while building (null: torch's default). One thread per process is the
-# fastest on a shared machine: OpenMP threads spin-wait for each other when cores are busy.
-threads: 1
-# Clips read (and retargeted) ahead in a loader thread, beside the rendering.
-prefetch: 1
-# Render processes beside the builder (0: render in the builder process). On an idle
-# multi-core machine 2 or more speed the build up; on a busy one they only add overhead.
-# The output is the same bytes for any number.
-workers: 0
-# Fractions of frames per split; whole clips go to one split (protocol "clip"),
-# and the same fractions cut the shuffled frames for protocol "random_frame".
-split: {train: 0.8, val: 0.1, test: 0.1}
-placement:
-  distance: [1.5, 4.0]          # root depth (m); raised where a body does not fit at the near end
-  yaw_deg: [-45.0, 45.0]        # heading about the vertical; 0 faces the camera
-  full_circle: false            # true: heading uniform over 360 deg
-  camera_height: [0.8, 1.1]     # camera above the floor (m); the camera is level
-  lateral: 1.0                  # fraction of the sideways range that keeps the body in view
-  margin_px: 2                  # free pixels at the image border
-# Kinect v2 sensor noise (cascade_torch.render.noise.KinectNoise keyword arguments), or null for exact depth.
-noise: null
