@@ -1,6 +1,9 @@
 # Every key of a data config that cascade_torch.data.build reads, with its default: the data
 # group's options (conf/data/*.yaml) start from this file and set only their source and
 # what differs. Not a data option itself (pick one with data=NAME / +data=NAME).
+# Set by every data option: its name and its clip source (procedural or mocap).
+name: ???
+source: ???
 # Dataset folder (relative paths: to the working directory).
 output: outputs/data/${data.name}
 # Stop after this many frames (views included); null: all clips.
