@@ -130,9 +130,9 @@ def _uniform(g: torch.Generator, n: int, lo: Tensor | float, hi: Tensor | float)
 
 
 def place(q: Tensor, height: Tensor, bones: Tensor, body: BodyModel, camera: Camera, generator: torch.Generator,
-          distance: Tuple[float, float] = (1.5, 4.0), yaw_deg: Tuple[float, float] = (-45.0, 45.0),
-          camera_height: Tuple[float, float] = (0.8, 1.1), lateral: float = 1.0,
-          margin_px: float = 2.0) -> Tensor:
+          distance: Optional[Tuple[float, float]] = None, yaw_deg: Optional[Tuple[float, float]] = None,
+          camera_height: Optional[Tuple[float, float]] = None, lateral: Optional[float] = None,
+          margin_px: Optional[float] = None) -> Tensor:
     """Put bodies in front of the camera, feet on a level floor, whole body in view.
 
     The source's root position and heading are replaced; its pitch and roll and
@@ -151,9 +151,18 @@ def place(q: Tensor, height: Tensor, bones: Tensor, body: BodyModel, camera: Cam
         lateral: fraction of the admissible lateral range used, in [0, 1].
         margin_px: pixels kept free at the image border.
 
+        Each placement setting left None is `data.placement`'s default (conf/data_common/default.yaml).
+
     Returns:
         (B, 38) float64 placed poses.
     """
+    if None in (distance, yaw_deg, camera_height, lateral, margin_px):
+        pl = data_defaults()["placement"]
+        distance = tuple(pl["distance"]) if distance is None else distance
+        yaw_deg = tuple(pl["yaw_deg"]) if yaw_deg is None else yaw_deg
+        camera_height = tuple(pl["camera_height"]) if camera_height is None else camera_height
+        lateral = float(pl["lateral"]) if lateral is None else lateral
+        margin_px = float(pl["margin_px"]) if margin_px is None else margin_px
     B = q.shape[0]
     out = q.to(torch.float64).clone()
     out[:, 0:3] = 0.0
