@@ -29,7 +29,7 @@ def load_model(path: PathLike):
     if not p.is_file():
         raise FileNotFoundError(f"checkpoint {str(p)!r} does not exist")
     if _is_trainer_checkpoint(p):
-        from ..config.validate import skeleton_signature
+        from ..skeleton.definition import skeleton_signature
         ckpt = load_checkpoint(p)
         if ckpt.get("skeleton") != skeleton_signature():
             raise ValueError(f"checkpoint {str(p)!r} was written for another skeleton")

@@ -137,7 +137,7 @@ class CascadeModule:
 
     @staticmethod
     def skeleton_signature() -> Dict[str, Any]:
-        from ..config.validate import skeleton_signature
+        from ..skeleton.definition import skeleton_signature
 
         return skeleton_signature()
 
