@@ -11,9 +11,8 @@ from cascade_torch.camera.pinhole import Camera
 from cascade_torch.runtime.export import sample_frames
 from cascade_torch.model.features import sample_features
 from cascade_torch.model.init import foreground_points, mean_shift, mean_shift_cm
-from cascade_torch.learners.forest import fit_forest
-from cascade_torch.runtime.compile import (FastCascade, RuntimeBuildError, block_tables, check_fk_plan, compose_affine,
-                                   fk_plan, forest_arrays, foreground_points_fast,
+from cascade_torch.runtime.compile import (FastCascade, RuntimeBuildError, check_fk_plan, compose_affine,
+                                   fk_plan, foreground_points_fast,
                                    grid_rays)
 from cascade_torch.skeleton.definition import Skeleton
 
@@ -144,37 +143,6 @@ def test_joint_position_objective_is_refused():
     m = CascadedPoseRegressor(Camera.kinect_v2(), "joint_position")
     with pytest.raises(RuntimeBuildError, match="joint_position"):
         FastCascade.from_model(m)
-
-
-@pytest.mark.parametrize("depth", [1, 5, 12])
-def test_block_tables_reproduce_flatforest(depth):
-    rng = np.random.default_rng(depth)
-    X = rng.normal(size=(500, 10)).astype(np.float32)
-    Y = rng.normal(size=(500, 3)).astype(np.float32)
-    ff = fit_forest(X, Y, n_trees=3, max_depth=depth, max_features=0.5, seed=depth)
-    trees = forest_arrays(ff)
-    for L in (None, 1, 3):
-        t = block_tables(trees, L)
-        ids = _walk(t, torch.from_numpy(X))
-        vals = t["leaf_value"][ids - t["base"]]  # (N, T, D)
-        w = torch.tensor([tr["scale"] for tr in trees]).view(1, -1, 1)
-        pred = (vals * w).sum(1)
-        assert (pred - ff(torch.from_numpy(X))).abs().max() < 1e-6
-
-
-def _walk(t, X):
-    """Reference traversal of block tables, one level at a time in Python."""
-    S = 2 ** t["L"] - 1
-    ids = t["roots"].expand(X.shape[0], -1).clone()
-    for _ in range(t["n_steps"]):
-        r = ids.clamp(max=t["n_blocks"])
-        h = torch.zeros_like(r)
-        for _l in range(t["L"]):
-            f = t["bfeat"][r, h]
-            go = X.gather(1, f) > t["bthr"][r, h]
-            h = 2 * h + 1 + go.long()
-        ids = t["bexit"][(h - S) * t["n_blocks"] + ids]
-    return ids
 
 
 def test_fk_plan_matches_skeleton_with_camera_root():

@@ -1,24 +1,18 @@
-"""Weak learners of the cascade: ``fit(X (N, F) float32, Y (N, D) float32) -> StageRegressor``.
+"""Weak learners of the cascade and the protocol they follow (``protocol.py``).
 
-A StageRegressor is an ``nn.Module`` whose ``forward(X (N, F))`` returns ``(N, D)``
-and which scripts with ``torch.jit.script``. The paper's learner is the hard
-random forest of ``forest.py``.
+A learner's ``fit(X (N, F) float32, Y (N, D) float32, seed)`` returns a stage
+regressor: an ``nn.Module`` whose ``forward(X (N, F))`` returns ``(N, D)``, which
+scripts with ``torch.jit.script`` and declares ``scale_outputs_``,
+``runtime_tables`` and its checkpoint (see ``protocol.StageRegressor``). The
+paper's learner is the hard random forest of ``forest.py``; ``linear.py`` is a
+light ridge-regression stand-in.
 """
-from __future__ import annotations
-
-from typing import Protocol, Union
-
-import numpy as np
-from torch import Tensor, nn
 
 from .forest import FlatForest, ForestError, ForestLearner, fit_forest
+from .linear import LinearLearner, LinearStageRegressor
+from .protocol import (ForestTables, Learner, LinearTables, OOBLearner, RuntimeTables, StageRegressor,
+                       register_stage_regressor, stage_regressor_class, supports_oob)
 
-__all__ = ["Learner", "FlatForest", "ForestError", "ForestLearner", "fit_forest"]
-
-
-class Learner(Protocol):
-    """What the cascade trainer calls once per stage."""
-
-    def fit(self, X: Union[np.ndarray, Tensor], Y: Union[np.ndarray, Tensor]) -> nn.Module:
-        """Fit on (N, F) features and (N, D) targets; return a scriptable (N, F) -> (N, D) module."""
-        ...
+__all__ = ["Learner", "OOBLearner", "StageRegressor", "RuntimeTables", "ForestTables", "LinearTables",
+           "supports_oob", "register_stage_regressor", "stage_regressor_class", "FlatForest", "ForestError",
+           "ForestLearner", "fit_forest", "LinearLearner", "LinearStageRegressor"]

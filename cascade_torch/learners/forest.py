@@ -3,26 +3,32 @@
 ``fit_forest`` fits scikit-learn's multi-output ``RandomForestRegressor`` or
 ``ExtraTreesRegressor`` and converts it with ``FlatForest.from_sklearn`` into an
 ``nn.Module`` that scripts with ``torch.jit.script`` and reproduces ``predict``.
-The module keeps scikit-learn's tree arrays, padded to ``(n_trees, max_nodes)``
-with leaves pointing to themselves, and a derived *block layout* that the hot
-path uses: every tree is cut into complete subtrees ("blocks") of ``k`` levels,
-so a forest of depth ``D`` is traversed in ``ceil(D / k)`` fixed steps for all
-trees and samples at once. For a small batch a step tests all ``2**k - 1``
-nodes of the current block and resolves the path with one tiny matmul and an
-argmax (few TorchScript ops, which is what costs time at batch 1); for a large
-batch the same tables are walked one level at a time (least work per sample).
-Thresholds are rounded down to the largest float32 not above scikit-learn's
+The module holds the tree tables of ``ops.trees`` (the same tables and traversal
+kernels the runtime packs its fused stages into): scikit-learn's tree arrays,
+padded to ``(n_trees, max_nodes)`` with leaves pointing to themselves, and a
+derived *block layout* that the hot path uses: every tree is cut into complete
+subtrees ("blocks") of ``k`` levels, so a forest of depth ``D`` is traversed in
+``ceil(D / k)`` fixed steps for all trees and samples at once. For a small batch
+a step tests all ``2**k - 1`` nodes of the current block and resolves the path
+with one tiny matmul and an argmax (few TorchScript ops, which is what costs
+time at batch 1); for a large batch the same tables are walked one level at a
+time (least work per sample). Thresholds are rounded down to the largest float32 not above scikit-learn's
 float64 threshold, which makes ``x <= t`` in float32 identical to
 scikit-learn's float64 comparison of a float32 input.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, List, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
 from torch import Tensor, nn
+
+from ..ops.trees import (DEFAULT_MATMUL_MAX_ROWS, DEFAULT_MAX_BLOCK_DEPTH, ForestError, TreeArrays, TreeTables,
+                         block_leaf_ids, block_leaf_ids_matmul, block_leaf_ids_walk, build_tree_tables,
+                         floor_to_float32, path_score_matrix, trees_from_node_tables, use_block_matmul)
+from .protocol import ForestTables, register_stage_regressor
 
 __all__ = [
     "ForestError",
@@ -38,12 +44,6 @@ __all__ = [
 KINDS = ("random", "extra")
 LEAF_DTYPES = {"float32": torch.float32, "float16": torch.float16}
 FLOAT16_MAX = 65504.0
-# Largest block depth chosen automatically: a block of k levels costs a
-# (rows, 2**k) @ (2**k, 2**k) matmul per step, cheap up to k = 6 at batch 1.
-DEFAULT_MAX_BLOCK_DEPTH = 6
-# Batch rows (batch * n_trees) up to which the all-nodes-of-a-block matmul path
-# beats the level walk; measured with tools/bench_forest.py.
-DEFAULT_MATMUL_MAX_ROWS = 256
 
 
 _BUFFERS = ("children_left", "children_right", "feature", "threshold", "node_count", "node_leaf", "leaf_node",
@@ -51,311 +51,15 @@ _BUFFERS = ("children_left", "children_right", "feature", "threshold", "node_cou
             "tree_weight", "meta", "leaf_value")
 _STRATEGIES = ("auto", "matmul", "walk")
 
-
-class ForestError(ValueError):
-    """A forest argument or input is invalid; the message names the key, the value and what was expected."""
-
-
-# --------------------------------------------------------------------------- pure helpers
-
-
-def floor_to_float32(threshold: np.ndarray) -> np.ndarray:
-    """Round float64 thresholds down to the largest float32 not above them.
-
-    scikit-learn compares a float32 feature value ``x`` with a float64
-    threshold ``t``; for float32 ``x``, ``x <= t`` holds exactly when
-    ``x <= floor32(t)``, so the comparison can be done in float32 without error.
-
-    Args:
-        threshold: (n,) float64 thresholds.
-
-    Returns:
-        (n,) float32 thresholds ``t32`` with ``t32 <= threshold`` and no float32 in between.
-    """
-    t64 = np.asarray(threshold, dtype=np.float64)
-    with np.errstate(over="ignore"):
-        t32 = t64.astype(np.float32)
-    over = t32.astype(np.float64) > t64
-    t32[over] = np.nextafter(t32[over], np.float32(-np.inf))
-    return t32
-
-
-def _tree_depths(left: np.ndarray, right: np.ndarray) -> np.ndarray:
-    """Depth of every node of one tree (root 0), level by level; ``left/right`` use -1 at leaves."""
-    depth = np.zeros(left.shape[0], dtype=np.int64)
-    frontier = np.zeros(1, dtype=np.int64)
-    d = 0
-    while frontier.size:
-        depth[frontier] = d
-        inner = frontier[left[frontier] >= 0]
-        frontier = np.concatenate([left[inner], right[inner]])
-        d += 1
-    return depth
-
-
-def _score_matrix(k: int) -> np.ndarray:
-    """(2**k, 2**k) matrix that turns a block's test bits into per-exit path scores.
-
-    Slot 0 of a block is a test that is always true (offset row); slots
-    1..2**k-1 are the block's nodes in heap order (children of i: 2i, 2i+1);
-    exit e is heap position 2**k + e. With ``bit = (x <= t)`` (1 = go left),
-    ``bits @ M`` counts, for every exit, the nodes on its path whose test agrees
-    with the path: exactly ``k`` for the exit reached, at most ``k - 1`` for
-    any other, so ``argmax`` picks the exit.
-    """
-    s = 1 << k
-    m = np.zeros((s, s), dtype=np.float32)
-    for e in range(s):
-        h = s + e
-        while h > 1:
-            parent = h >> 1
-            if h & 1:  # right turn: agrees when the bit is 0
-                m[parent, e] = -1.0
-                m[0, e] += 1.0
-            else:
-                m[parent, e] = 1.0
-            h = parent
-    return m
-
-
-@dataclass
-class _Trees:
-    """scikit-learn's arrays of every tree (children -1 at leaves, feature -2 at leaves)."""
-
-    left: List[np.ndarray]
-    right: List[np.ndarray]
-    feature: List[np.ndarray]
-    threshold: List[np.ndarray]  # float32, already rounded down
-    value: List[np.ndarray]  # (n_nodes, D) float64 or float32
-
-
-def _build_layout(trees: _Trees, block_depth: Optional[int], max_block_depth: int) -> dict:
-    """Turn per-tree arrays into the padded scikit-learn buffers plus the block layout.
-
-    Leaf ids: every leaf gets a row of ``leaf_value``. Leaves reached before the
-    last step must survive the remaining steps, so they also get an absorbing
-    block row (all exits point back to itself); these come first so that their
-    row id equals their leaf id. Real blocks follow.
-    """
-    n_trees = len(trees.left)
-    depths = [_tree_depths(l, r) for l, r in zip(trees.left, trees.right)]
-    max_depth = int(max(int(d.max()) for d in depths))
-    if max_depth == 0:
-        k, n_steps = 1, 0
-    elif block_depth is None:
-        n_steps = -(-max_depth // max_block_depth)
-        k = -(-max_depth // n_steps)
-    else:
-        k = int(block_depth)
-        n_steps = -(-max_depth // k)
-    s = 1 << k
-
-    leaf_masks = [l < 0 for l in trees.left]
-    steps_to_reach = [-(-d // k) for d in depths]  # steps after which a node is reached
-    absorbing = [m & (st < n_steps) for m, st in zip(leaf_masks, steps_to_reach)]
-    n_absorb = int(sum(int(a.sum()) for a in absorbing))
-    leaf_id: List[np.ndarray] = []
-    nxt_abs, nxt_leaf = 0, n_absorb
-    for m, a in zip(leaf_masks, absorbing):
-        ids = np.full(m.shape[0], -1, dtype=np.int64)
-        na, nl = int(a.sum()), int((m & ~a).sum())
-        ids[a] = np.arange(nxt_abs, nxt_abs + na)
-        ids[m & ~a] = np.arange(nxt_leaf, nxt_leaf + nl)
-        nxt_abs += na
-        nxt_leaf += nl
-        leaf_id.append(ids)
-    n_leaves = nxt_leaf
-    out_dim = int(trees.value[0].shape[1])
-
-    block_row: List[np.ndarray] = []
-    nxt_row = n_absorb
-    for l, d in zip(trees.left, depths):
-        rows = np.full(l.shape[0], -1, dtype=np.int64)
-        roots = np.nonzero((l >= 0) & (d % k == 0))[0]
-        rows[roots] = np.arange(nxt_row, nxt_row + roots.size)
-        nxt_row += roots.size
-        block_row.append(rows)
-    n_rows = nxt_row
-    if (n_rows + 1) * s >= 2**31:  # int32 slot ids in the level walk
-        raise ForestError(f"forest too large for the block layout: {n_rows} rows x {s} slots >= 2**31")
-
-    blk_feature = np.zeros((n_rows, s), dtype=np.int32)
-    blk_threshold = np.full((n_rows, s), np.inf, dtype=np.float32)
-    blk_exit = np.zeros((n_rows, s), dtype=np.int32)
-    blk_exit[:n_absorb] = np.arange(n_absorb, dtype=np.int32)[:, None]
-    leaf_value = np.zeros((n_leaves, out_dim), dtype=np.float64)
-    leaf_node = np.zeros(n_leaves, dtype=np.int32)
-    root_row = np.zeros(n_trees, dtype=np.int64)
-
-    for t in range(n_trees):
-        l, r = trees.left[t], trees.right[t]
-        f, th, d = trees.feature[t], trees.threshold[t], depths[t]
-        lid, brow = leaf_id[t], block_row[t]
-        is_leaf = l < 0
-        ident = np.where(is_leaf, lid, brow)  # id of a node met at a block boundary
-        root_row[t] = ident[0]
-        leaves = np.nonzero(is_leaf)[0]
-        leaf_value[lid[leaves]] = trees.value[t][leaves]
-        leaf_node[lid[leaves]] = leaves
-        # heap position of every node inside its block, and the block's row
-        local = np.zeros(l.shape[0], dtype=np.int64)
-        row = np.full(l.shape[0], -1, dtype=np.int64)
-        frontier = np.zeros(1, dtype=np.int64)
-        local[0], row[0] = 1, brow[0]
-        while frontier.size:
-            inner = frontier[~is_leaf[frontier]]
-            for child, bit in ((l[inner], 0), (r[inner], 1)):
-                starts = d[child] % k == 0
-                local[child] = np.where(starts, 1, 2 * local[inner] + bit)
-                row[child] = np.where(starts, brow[child], row[inner])
-            frontier = np.concatenate([l[inner], r[inner]])
-        inner = np.nonzero(~is_leaf)[0]
-        blk_feature[row[inner], local[inner]] = f[inner]
-        blk_threshold[row[inner], local[inner]] = th[inner]
-        # exits of nodes on a block's last level
-        last = inner[d[inner] % k == k - 1]
-        for child, bit in ((l[last], 0), (r[last], 1)):
-            blk_exit[row[last], 2 * local[last] + bit - s] = ident[child]
-        # a leaf inside a block owns every exit below its heap position
-        inside = leaves[d[leaves] % k != 0]
-        for lev in range(1, k):
-            sel = inside[d[inside] % k == lev]
-            if sel.size == 0:
-                continue
-            span = 1 << (k - lev)
-            cols = local[sel][:, None] * span - s + np.arange(span)[None, :]
-            blk_exit[row[sel][:, None], cols] = lid[sel][:, None]
-
-    max_nodes = max(int(l.shape[0]) for l in trees.left)
-    pad_left = np.zeros((n_trees, max_nodes), dtype=np.int32)
-    pad_right = np.zeros((n_trees, max_nodes), dtype=np.int32)
-    pad_feature = np.full((n_trees, max_nodes), -2, dtype=np.int32)
-    pad_threshold = np.full((n_trees, max_nodes), -2.0, dtype=np.float32)
-    node_leaf = np.full((n_trees, max_nodes), -1, dtype=np.int32)
-    for t in range(n_trees):
-        l, r = trees.left[t], trees.right[t]
-        n = l.shape[0]
-        own = np.arange(max_nodes, dtype=np.int32)
-        pad_left[t], pad_right[t] = own, own  # leaves and padding point to themselves
-        pad_left[t, :n] = np.where(l < 0, own[:n], l)
-        pad_right[t, :n] = np.where(r < 0, own[:n], r)
-        pad_feature[t, :n] = np.where(l < 0, -2, trees.feature[t])
-        pad_threshold[t, :n] = np.where(l < 0, np.float32(-2.0), trees.threshold[t])
-        node_leaf[t, :n] = leaf_id[t]
-
-    return dict(
-        root_feature=blk_feature[root_row] if n_steps else np.zeros((n_trees, s), dtype=np.int32),
-        root_threshold=blk_threshold[root_row] if n_steps else np.full((n_trees, s), np.inf, dtype=np.float32),
-        children_left=pad_left,
-        children_right=pad_right,
-        feature=pad_feature,
-        threshold=pad_threshold,
-        node_count=np.array([l.shape[0] for l in trees.left], dtype=np.int32),
-        node_leaf=node_leaf,
-        leaf_value=leaf_value,
-        leaf_node=leaf_node,
-        blk_feature=blk_feature,
-        blk_threshold=blk_threshold,
-        blk_exit=blk_exit,
-        root_row=root_row,
-        score=_score_matrix(k),
-        block_depth=k,
-        n_steps=n_steps,
-        max_depth=max_depth,
-    )
-
-
-@torch.jit.script
-def block_leaf_ids_matmul(
-    x: Tensor,
-    blk_feature: Tensor,
-    blk_threshold: Tensor,
-    blk_exit: Tensor,
-    root_row: Tensor,
-    root_feature: Tensor,
-    root_threshold: Tensor,
-    score: Tensor,
-    n_steps: int,
-) -> Tensor:
-    """Leaf ids by testing every node of the current block at once (few ops: for small batches).
-
-    Args:
-        x: (B, F) float32 features.
-        blk_feature: (n_rows, S) int32 feature tested in each block slot (S = 2**k).
-        blk_threshold: (n_rows, S) float32 thresholds (+inf in padding and slot 0).
-        blk_exit: (n_rows, S) int32 next row (or leaf id after the last step) per exit.
-        root_row: (T,) int64 first row of every tree.
-        root_feature: (T, S) int32, ``blk_feature[root_row]`` (saves two lookups).
-        root_threshold: (T, S) float32, ``blk_threshold[root_row]``.
-        score: (S, S) float32 path-score matrix of ``_score_matrix``.
-        n_steps: number of block steps, >= 1.
-
-    Returns:
-        (B * T,) leaf ids, sample-major.
-    """
-    b = x.size(0)
-    t = root_row.size(0)
-    s = score.size(0)
-    exits = blk_exit.view(-1)
-    # comparisons write straight into the float buffer the matmul reads: one op less per step
-    bits = torch.empty(b * t, s, dtype=score.dtype, device=x.device)
-    if b == 1:
-        # every tree reads the same sample: a stride-0 view, no copy, and the root rows need no lookup
-        xr = x.expand(t, x.size(1))
-        torch.le(xr.gather(1, root_feature), root_threshold, out=bits)
-        row = torch.take(exits, torch.add(torch.mm(bits, score).argmax(1), root_row, alpha=s))
-        for _ in range(n_steps - 1):
-            torch.le(xr.gather(1, blk_feature.index_select(0, row)), blk_threshold.index_select(0, row), out=bits)
-            row = torch.take(exits, torch.add(torch.mm(bits, score).argmax(1), row, alpha=s))
-        return row
-    row = root_row.repeat(b)
-    for _ in range(n_steps):
-        xv = x.gather(1, blk_feature.index_select(0, row).view(b, t * s)).view(b * t, s)
-        torch.le(xv, blk_threshold.index_select(0, row), out=bits)
-        row = torch.take(exits, torch.add(torch.mm(bits, score).argmax(1), row, alpha=s))
-    return row
-
-
-@torch.jit.script
-def block_leaf_ids_walk(
-    x: Tensor,
-    blk_feature: Tensor,
-    blk_threshold: Tensor,
-    blk_exit: Tensor,
-    root_row: Tensor,
-    block_depth: int,
-    n_steps: int,
-) -> Tensor:
-    """Leaf ids by walking the block tables one level at a time (least work: for large batches).
-
-    Args: as ``block_leaf_ids_matmul``, with ``block_depth`` = k instead of the score matrix.
-
-    Returns:
-        (B * T,) leaf ids, sample-major.
-    """
-    b = x.size(0)
-    t = root_row.size(0)
-    s = 1 << block_depth
-    feat = blk_feature.view(-1)
-    thr = blk_threshold.view(-1)
-    exits = blk_exit.view(-1)
-    # int32 slot ids halve the memory traffic of the (B * T,) state tensors
-    row = root_row.to(torch.int32).repeat(b)
-    for _ in range(n_steps):
-        base = row * s
-        g = base + 1
-        for _lv in range(block_depth):
-            xv = x.gather(1, feat.index_select(0, g).view(b, t)).view(-1)
-            go_right = xv > thr.index_select(0, g)
-            # heap child inside the block: base + 2 * (g - base) + go_right
-            g = torch.add(go_right, g, alpha=2) - base
-        row = exits.index_select(0, g - s)
-    return row
+# the tables and kernels live in ops.trees (shared with the runtime); old private names kept
+_Trees = TreeArrays
+_score_matrix = path_score_matrix
 
 
 # --------------------------------------------------------------------------- the module
 
 
+@register_stage_regressor
 class FlatForest(nn.Module):
     """A fitted regression forest as flat tensors; ``forward(x) == estimator.predict(x)``.
 
@@ -369,7 +73,10 @@ class FlatForest(nn.Module):
     ``blk_feature``/``blk_threshold``/``blk_exit`` (n_rows, 2**k),
     ``root_row`` (T,), ``root_feature``/``root_threshold`` (T, 2**k), ``score``
     (2**k, 2**k), ``tree_weight`` (1, T) = 1/T, ``meta`` (n_features, out_dim,
-    block_depth, n_steps, max_depth).
+    block_depth, n_steps, max_depth). The tables are ``ops.trees.TreeTables``; the
+    forward runs the kernels of ``ops.trees``. As a stage regressor
+    (``learners.protocol``) it hands the runtime its trees through
+    ``runtime_tables()``.
 
     Attributes:
         n_trees: number of trees T.
@@ -419,21 +126,19 @@ class FlatForest(nn.Module):
         if block_depth is not None:
             _check_int("block_depth", block_depth, 1, 10)
         trees = _as_trees(children_left, children_right, feature, threshold, value, int(n_features))
-        layout = _build_layout(trees, block_depth, DEFAULT_MAX_BLOCK_DEPTH)
-        self._set_buffers(layout, dtype, int(n_features))
+        self._set_buffers(build_tree_tables(trees, block_depth, DEFAULT_MAX_BLOCK_DEPTH), dtype, int(n_features))
         self._set_attributes(strategy, matmul_max_rows)
 
-    def _set_buffers(self, layout: dict, dtype: torch.dtype, n_features: int) -> None:
-        values = layout["leaf_value"]
+    def _set_buffers(self, tables: TreeTables, dtype: torch.dtype, n_features: int) -> None:
+        values = tables.leaf_value
         if dtype == torch.float16 and values.size and np.abs(values).max() > FLOAT16_MAX:
             raise ForestError(
                 f"leaf_dtype=float16 cannot hold leaf values up to {np.abs(values).max():.3g} (max {FLOAT16_MAX})"
             )
-        layout = dict(layout)
-        n_trees = layout["root_row"].shape[0]
-        layout["tree_weight"] = np.full((1, n_trees), 1.0 / n_trees, dtype=np.float32)
-        layout["meta"] = np.array([n_features, values.shape[1], layout["block_depth"], layout["n_steps"],
-                                   layout["max_depth"]], dtype=np.int64)
+        layout = {name: getattr(tables, name) for name in _BUFFERS[:-3]}
+        layout["tree_weight"] = np.full((1, tables.n_trees), 1.0 / tables.n_trees, dtype=np.float32)
+        layout["meta"] = np.array([n_features, values.shape[1], tables.block_depth, tables.n_steps,
+                                   tables.max_depth], dtype=np.int64)
         for name in _BUFFERS[:-1]:
             self.register_buffer(name, torch.from_numpy(np.ascontiguousarray(layout[name])))
         self.register_buffer("leaf_value", torch.from_numpy(values).to(dtype))
@@ -536,9 +241,20 @@ class FlatForest(nn.Module):
                               f"(block_depth={self.block_depth}, n_trees={self.n_trees}, out_dim={self.out_dim})")
         return self
 
+    @classmethod
+    def from_checkpoint(cls, tensors: Mapping[str, Tensor], meta: Mapping[str, Any]) -> "FlatForest":
+        """Rebuild from a checkpoint's ``state_dict()`` tensors and ``checkpoint_meta()`` (see ``learners.protocol``)."""
+        return cls.from_state_dict(tensors, **dict(meta))
+
     def checkpoint_meta(self) -> dict:
         """JSON-able keywords that ``from_state_dict`` needs besides the tensors."""
         return {"strategy": self.strategy, "matmul_max_rows": self.matmul_max_rows}
+
+    @torch.jit.unused
+    def runtime_tables(self) -> ForestTables:
+        """The trees for the runtime: per-tree arrays, leaf values as float32, each tree weighted 1 / T."""
+        weight = tuple(float(w) for w in self.tree_weight.double().reshape(-1).tolist())
+        return ForestTables(self._trees_from_buffers(), weight, self.n_features)
 
     # ------------------------------------------------------------------ evaluation
 
@@ -583,15 +299,11 @@ class FlatForest(nn.Module):
                 self.n_features, x.shape))
         if x.dtype != torch.float32:
             x = x.to(torch.float32)
-        b = x.size(0)
-        if self.n_steps == 0:
-            return self.root_row.repeat(b)
-        use_matmul = self.mode == 1 or (self.mode == 0 and b * self.n_trees <= self.matmul_max_rows)
-        if use_matmul:
-            return block_leaf_ids_matmul(x, self.blk_feature, self.blk_threshold, self.blk_exit, self.root_row,
-                                         self.root_feature, self.root_threshold, self.score, self.n_steps)
-        return block_leaf_ids_walk(x, self.blk_feature, self.blk_threshold, self.blk_exit, self.root_row,
-                                   self.block_depth, self.n_steps)
+        use_matmul = self.mode == 1 or (self.mode == 0 and use_block_matmul(x.size(0) * self.n_trees,
+                                                                              self.matmul_max_rows))
+        return block_leaf_ids(x, self.blk_feature, self.blk_threshold, self.blk_exit, self.root_row,
+                              self.root_feature, self.root_threshold, self.score, self.block_depth, self.n_steps,
+                              use_matmul)
 
     @torch.jit.export
     def leaf_nodes(self, x: Tensor) -> Tensor:
@@ -662,30 +374,18 @@ class FlatForest(nn.Module):
         mapping[sel] = torch.arange(sel.numel())
         return self.remap_features(mapping, n_features=int(sel.numel()))
 
-    def _rebuilt(self, trees: _Trees, n_features: int) -> "FlatForest":
-        layout = _build_layout(trees, self.block_depth, DEFAULT_MAX_BLOCK_DEPTH)
+    def _rebuilt(self, trees: TreeArrays, n_features: int) -> "FlatForest":
+        tables = build_tree_tables(trees, self.block_depth, DEFAULT_MAX_BLOCK_DEPTH)
         new = FlatForest.__new__(FlatForest)
         nn.Module.__init__(new)
-        new._set_buffers(layout, self.leaf_value.dtype, n_features)
+        new._set_buffers(tables, self.leaf_value.dtype, n_features)
         new._set_attributes(self.strategy, self.matmul_max_rows)
         return new
 
-    def _trees_from_buffers(self) -> _Trees:
+    def _trees_from_buffers(self) -> TreeArrays:
         """Per-tree scikit-learn arrays (children -1 at leaves) recovered from the padded buffers."""
-        out = _Trees([], [], [], [], [])
-        values = self.leaf_value.float().cpu().numpy()
-        for t in range(self.n_trees):
-            n = int(self.node_count[t])
-            leaf = self.node_leaf[t, :n].cpu().numpy()
-            is_leaf = leaf >= 0
-            out.left.append(np.where(is_leaf, -1, self.children_left[t, :n].cpu().numpy()).astype(np.int64))
-            out.right.append(np.where(is_leaf, -1, self.children_right[t, :n].cpu().numpy()).astype(np.int64))
-            out.feature.append(self.feature[t, :n].cpu().numpy().astype(np.int64))
-            out.threshold.append(self.threshold[t, :n].cpu().numpy().astype(np.float32))
-            v = np.zeros((n, self.out_dim), dtype=np.float32)
-            v[is_leaf] = values[leaf[is_leaf]]
-            out.value.append(v)
-        return out
+        return trees_from_node_tables(self.children_left, self.children_right, self.feature, self.threshold,
+                                      self.node_count, self.node_leaf, self.leaf_value)
 
     def extra_repr(self) -> str:
         return (f"n_trees={self.n_trees}, n_features={self.n_features}, out_dim={self.out_dim}, "
@@ -945,13 +645,13 @@ def _as_matrix(key: str, a: Union[np.ndarray, Tensor]) -> np.ndarray:
 
 
 def _as_trees(left: Sequence[np.ndarray], right: Sequence[np.ndarray], feature: Sequence[np.ndarray],
-              threshold: Sequence[np.ndarray], value: Sequence[np.ndarray], n_features: int) -> _Trees:
+              threshold: Sequence[np.ndarray], value: Sequence[np.ndarray], n_features: int) -> TreeArrays:
     """Validate per-tree arrays and normalise dtypes (thresholds rounded down to float32)."""
     n = len(left)
     if n == 0 or not (len(right) == len(feature) == len(threshold) == len(value) == n):
         raise ForestError(f"tree arrays: expected the same non-zero number of trees, got "
                           f"{[len(left), len(right), len(feature), len(threshold), len(value)]}")
-    out = _Trees([], [], [], [], [])
+    out = TreeArrays([], [], [], [], [])
     out_dim = None
     for t in range(n):
         l = np.asarray(left[t], dtype=np.int64)

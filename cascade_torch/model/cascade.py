@@ -54,6 +54,9 @@ from ..evaluation.metrics import exact_mean, group_errors_cm
 from .objectives import (FEATURE_FRAMES, GN_PRIORS, OBJECTIVES, PRECONDITIONERS, TARGETS, Objective, line_search,
                          make_objective, root_feature_frames, root_frame_from_joints, step_loss)
 from ..skeleton.definition import Skeleton
+# the linear learner lives in learners.linear; configs and callers name it here too
+from ..learners.linear import LinearLearner as LinearLearner, LinearStageRegressor as LinearStageRegressor
+from ..learners.protocol import Learner, stage_regressor_class, stage_regressor_kinds, supports_oob
 
 FORMAT = "cascade_torch.cascade"
 FORMAT_VERSION = 1
@@ -269,49 +272,9 @@ def derived_seed(seed: int, stage: int, purpose: str) -> int:
 
 
 # ------------------------------------------------------------------- regressors
-class LinearStageRegressor(nn.Module):
-    """Ridge-regression weak learner `X W + b` (a light stand-in for forests in tests)."""
-
-    def __init__(self, weight: Tensor, bias: Tensor) -> None:
-        super().__init__()
-        self.register_buffer("weight", weight.float().contiguous())
-        self.register_buffer("bias", bias.float().contiguous())
-
-    def forward(self, x: Tensor) -> Tensor:
-        return torch.addmm(self.bias, x.clamp(-10.0, 10.0), self.weight)
-
-    @torch.jit.unused
-    def scale_outputs_(self, scale: Tensor) -> "LinearStageRegressor":
-        """Multiply every output column by `scale` (D,) in place."""
-        self.weight.mul_(scale[None, :])
-        self.bias.mul_(scale)
-        return self
-
-
-class LinearLearner:
-    """Fits `LinearStageRegressor` by ridge regression on clamped features."""
-
-    def __init__(self, ridge: float = 1e-3) -> None:
-        self.ridge = float(ridge)
-
-    def fit(self, X: Tensor, Y: Tensor, seed: int = 0) -> LinearStageRegressor:
-        x = X.double().clamp(-10.0, 10.0)
-        mx, my = x.mean(0), Y.double().mean(0)
-        xc, yc = x - mx, Y.double() - my
-        A = xc.T @ xc + self.ridge * x.shape[0] * torch.eye(x.shape[1], dtype=torch.float64)
-        W = torch.linalg.solve(A, xc.T @ yc)
-        return LinearStageRegressor(W, my - mx @ W)
-
-
-def _fit_learner(learner: Any, X: Tensor, Y: Tensor, seed: int) -> nn.Module:
-    """Call the learner's `fit(X, Y, seed=...)` (or `fit(X, Y)` / a callable)."""
-    fit = getattr(learner, "fit", None) or learner
-    try:
-        return fit(X, Y, seed=seed)
-    except TypeError as e:
-        if "seed" not in str(e):
-            raise
-        return fit(X, Y)
+def _fit_learner(learner: Learner, X: Tensor, Y: Tensor, seed: int) -> nn.Module:
+    """One stage's fit: the learner protocol's `fit(X, Y, seed)` (see `learners.protocol`)."""
+    return learner.fit(X, Y, seed=seed)
 
 
 def _regressor_record(reg: nn.Module) -> Tuple[str, Dict[str, Any], Dict[str, Tensor]]:
@@ -329,23 +292,19 @@ def _as_restored(reg: nn.Module) -> nn.Module:
     model in memory, its checkpoint and its file predict the same bits; a regressor of a
     kind checkpoints do not know is only given the canonical layout."""
     kind, meta, tensors = _regressor_record(reg)
-    if kind in ("LinearStageRegressor", "FlatForest"):
+    if kind in stage_regressor_kinds():
         return _build_regressor(kind, meta, tensors)
     return canonical_(reg)
 
 
 def _build_regressor(kind: str, meta: Dict[str, Any], tensors: Dict[str, Tensor]) -> nn.Module:
-    """Rebuild a regressor of a known kind from its tensors (no code from the file runs)."""
-    if kind == "LinearStageRegressor":
-        return LinearStageRegressor(tensors["weight"], tensors["bias"])
-    if kind == "FlatForest":
-        from ..learners.forest import FlatForest
-
-        if hasattr(FlatForest, "from_state_dict"):
-            return FlatForest.from_state_dict(tensors, **meta) if meta else FlatForest.from_state_dict(tensors)
-        raise CheckpointError("this version's FlatForest cannot be rebuilt from tensors (no from_state_dict)")
-    raise CheckpointError(f"unknown regressor kind {kind!r} in checkpoint; expected LinearStageRegressor or "
-                          f"FlatForest")
+    """Rebuild a regressor of a registered kind from its tensors (no code from the file runs)."""
+    try:
+        cls = stage_regressor_class(kind)
+    except KeyError:
+        raise CheckpointError(f"unknown regressor kind {kind!r} in checkpoint; expected one of "
+                              f"{list(stage_regressor_kinds())}") from None
+    return cls.from_checkpoint(tensors, meta)
 
 
 # ------------------------------------------------------------------------ model
@@ -715,14 +674,14 @@ class CascadeFitter:
 
     Args:
         cfg: the `CascadeConfig`.
-        learner: anything with `fit(X (N, F), Y (N, D), seed=int) -> nn.Module`
-            (e.g. `learners.forest.ForestLearner`).
+        learner: a `learners.protocol.Learner`: `fit(X (N, F), Y (N, D), seed=int) -> StageRegressor`
+            (e.g. `learners.forest.ForestLearner`); `state_update="oob"` needs an `OOBLearner`.
         train: `FrameSet` or `DepthDataset` (converted to compact crops).
         val: optional, likewise.
         skeleton: default `Skeleton.default()`.
     """
 
-    def __init__(self, cfg: CascadeConfig, learner: Any, train: Any, val: Any = None,
+    def __init__(self, cfg: CascadeConfig, learner: Learner, train: Any, val: Any = None,
                  skeleton: Optional[Skeleton] = None) -> None:
         cfg.validate()
         self.cfg = cfg
@@ -852,7 +811,7 @@ class CascadeFitter:
         seed = derived_seed(cfg.seed, h, "learner")
         oob: Optional[Tensor] = None
         if cfg.state_update == "oob":
-            if not hasattr(self.learner, "fit_oob"):
+            if not supports_oob(self.learner):
                 raise ValueError(f"CascadeConfig.state_update='oob' needs a learner with fit_oob (a bootstrap "
                                  f"forest); {type(self.learner).__name__} has none: set state_update='in_sample' "
                                  f"(model.cascade.state_update=in_sample)")

@@ -14,9 +14,10 @@ whatever its size:
 - only the features the trees actually test are computed, all probes of a stage by
   one matmul with the camera folded into the joint transforms (for large batches one
   per limb of a fused stage, over that limb's joints only: smaller intermediates);
-- the trees of a stage are re-packed into blocks of L levels (heap-ordered, 2^L - 1
-  tests, 2^L exits): for small batches all tests of the current block of every tree
-  are evaluated at once and the exit is found by one matmul against the block's
+- the trees of a stage are re-packed into the block tables of `ops.trees` (blocks of
+  L levels, heap-ordered, 2^L - 1 tests, 2^L exits; the eager `FlatForest` uses the
+  same tables and kernels): for small batches all tests of the current block of every
+  tree are evaluated at once and the exit is found by one matmul against the block's
   path matrix plus an argmax (so depth 15 costs 3 block steps, not 15 gathers); for
   large batches the same tables are walked one level at a time (less work per frame);
 - leaf values, step size beta and the tree average are folded into one
@@ -35,7 +36,9 @@ import torch
 from torch import Tensor, nn
 
 from .. import BACKGROUND
+from ..learners.protocol import ForestTables, LinearTables, RuntimeTables
 from ..model.init import is_foreground, mean_shift_cm, pose_from_mode
+from ..ops.trees import ForestError, TreeArrays, TreeTables, block_leaf_ids, build_tree_tables, use_block_matmul
 
 __all__ = ["FastCascade", "FastStage", "RuntimeBuildError", "forest_arrays", "block_tables", "fk_plan",
            "stage_schedule", "compose_affine", "grid_rays", "foreground_points_fast"]
@@ -43,6 +46,8 @@ __all__ = ["FastCascade", "FastStage", "RuntimeBuildError", "forest_arrays", "bl
 # Batches up to this size use the block-parallel forest evaluation; larger ones walk the
 # blocks level by level (fewer element operations per frame).
 DEFAULT_SMALL_BATCH = 8
+# Largest automatic block depth of a fused stage's trees (depth 15: 3 steps of 5 levels).
+RUNTIME_MAX_BLOCK_DEPTH = 5
 
 
 class RuntimeBuildError(ValueError):
@@ -50,172 +55,49 @@ class RuntimeBuildError(ValueError):
 
 
 # ---------------------------------------------------------------------------- forests
-def forest_arrays(regressor: nn.Module) -> List[Dict[str, np.ndarray]]:
-    """Per-tree node arrays of a `learners.forest.FlatForest` in scikit-learn's layout.
+def forest_arrays(regressor: nn.Module) -> ForestTables:
+    """The trees of a forest stage regressor, from its declared `runtime_tables()`.
 
-    Reads the forest's public buffers: `children_left` / `children_right` / `feature` /
-    `threshold` padded to (n_trees, max_nodes) (leaves point to themselves),
-    `node_count` (T,), `node_leaf` (T, max_nodes) (leaf id or -1) and `leaf_value`
-    (n_leaves, D) (float32 or float16).
-
-    Returns:
-        one dict per tree: `left`, `right` (n,) int64 with -1 at leaves, `feature` (n,)
-        int64, `threshold` (n,) float32 (`x <= threshold` goes left), `value` (n, D)
-        float32 (leaf rows meaningful), `scale`: the factor applied to the tree sum
-        (`tree_weight`, or 1 / n_trees: the forest averages).
+    Raises:
+        RuntimeBuildError: the regressor does not declare forest tables.
     """
-    sd = dict(regressor.state_dict())
-    need = ("children_left", "children_right", "feature", "threshold", "node_count", "node_leaf", "leaf_value")
-    missing = [k for k in need if k not in sd]
-    if missing:
-        raise RuntimeBuildError(f"{type(regressor).__name__} lacks FlatForest buffers {missing}; "
-                                f"it has {sorted(sd)}")
-    left = sd["children_left"].long().cpu().numpy()
-    right = sd["children_right"].long().cpu().numpy()
-    feat = sd["feature"].long().cpu().numpy()
-    thr = sd["threshold"].float().cpu().numpy()
-    count = sd["node_count"].long().cpu().numpy()
-    node_leaf = sd["node_leaf"].long().cpu().numpy()
-    leaf_value = sd["leaf_value"].float().cpu().numpy()
-    n_trees = left.shape[0]
-    if "tree_weight" in sd:
-        weight = sd["tree_weight"].double().reshape(-1).tolist()
-        if len(weight) != n_trees:
-            raise RuntimeBuildError(f"tree_weight has {len(weight)} entries for {n_trees} trees")
-    else:
-        weight = [1.0 / n_trees] * n_trees
-    trees = []
-    for t in range(n_trees):
-        n = int(count[t])
-        lid = node_leaf[t, :n]
-        leaf = lid >= 0
-        value = np.zeros((n, leaf_value.shape[1]), dtype=np.float32)
-        value[leaf] = leaf_value[lid[leaf]]
-        trees.append({"left": np.where(leaf, -1, left[t, :n]), "right": np.where(leaf, -1, right[t, :n]),
-                      "feature": np.where(leaf, -2, feat[t, :n]), "threshold": thr[t, :n].astype(np.float32),
-                      "value": value, "scale": float(weight[t])})
-    return trees
+    tables = _runtime_tables(regressor)
+    if not isinstance(tables, ForestTables):
+        raise RuntimeBuildError(f"{type(regressor).__name__} is not a forest (its runtime_tables() is a "
+                                f"{type(tables).__name__})")
+    return tables
 
 
-def _tree_depths(left: np.ndarray, right: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    """Depth of every node reachable from node 0 (-1 elsewhere), and the reachable mask."""
-    n = left.shape[0]
-    depth = np.full(n, -1, dtype=np.int64)
-    depth[0] = 0
-    frontier = np.array([0])
-    d = 0
-    while frontier.size:
-        inner = frontier[left[frontier] >= 0]
-        kids = np.concatenate([left[inner], right[inner]])
-        if kids.size and (depth[kids] >= 0).any():
-            raise RuntimeBuildError("tree is not a tree (a node is reached twice)")
-        d += 1
-        depth[kids] = d
-        frontier = kids
-    return depth, depth >= 0
+def _runtime_tables(regressor: nn.Module) -> RuntimeTables:
+    """`regressor.runtime_tables()` (the stage regressor protocol), or RuntimeBuildError."""
+    get = getattr(regressor, "runtime_tables", None)
+    if not callable(get):
+        raise RuntimeBuildError(f"{type(regressor).__name__} declares no runtime_tables(): the runtime packs "
+                                f"stage regressors through learners.protocol.StageRegressor")
+    tables = get()
+    if not isinstance(tables, (ForestTables, LinearTables)):
+        raise RuntimeBuildError(f"{type(regressor).__name__}.runtime_tables() returned a {type(tables).__name__}; "
+                                f"expected ForestTables or LinearTables")
+    if isinstance(tables, ForestTables) and len(tables.tree_weight) != tables.trees.n_trees:
+        raise RuntimeBuildError(f"tree_weight has {len(tables.tree_weight)} entries for {tables.trees.n_trees} trees")
+    return tables
 
 
-def block_tables(trees: Sequence[Dict[str, np.ndarray]], block_depth: Optional[int] = None) -> Dict[str, Any]:
-    """Re-pack trees into blocks of L levels for the batched traversals of `FastStage`.
-
-    Every internal node at a depth that is a multiple of L roots a block: its subtree
-    down to L levels in heap order (slot h has children 2h+1, 2h+2), S = 2^L - 1 tests
-    and S + 1 exits. A leaf met inside a block is padded with never-true tests
-    (threshold +inf) so that the path runs down its leftmost descendants to one exit.
-    State ids are block ids `< n_blocks` or leaf ids `base + k` (k: row of `values`);
-    exit `e` of state `s` is `bexit[e * n_blocks + s]`, and leaf states map to
-    themselves through exit 0, the only exit of the padded dummy row `n_blocks`.
+def block_tables(trees: TreeArrays, block_depth: Optional[int] = None) -> TreeTables:
+    """The tree tables of `ops.trees` for a (fused) stage's trees, with the runtime's block depth.
 
     Args:
-        trees: from `forest_arrays` (features already remapped if wanted).
-        block_depth: L; chosen from the maximum depth (<= 5) if None.
+        trees: per-tree arrays, features already remapped to the stage's columns.
+        block_depth: levels per block k; None: the fewest steps with k <= 5 (a 32-slot
+            block keeps the batch-1 path matrix small), depth spread evenly.
 
-    Returns:
-        dict with `L`, `n_blocks` (int), `base`, `n_steps` (blocks per path), tensors
-        `bfeat` (n_blocks + 1, S) long, `bthr` (n_blocks + 1, S) float32, `bexit`
-        ((S + 1) n_blocks + n_leaves,) long, `roots` (T,) long, `path` (S, S + 1) and
-        `path_bias` (S + 1,) float32 (score of exit e = bits @ path + bias equals L only
-        on the taken exit), `leaf_value` (n_leaves, D) float32, `leaf_tree` (n_leaves,) long.
+    Raises:
+        RuntimeBuildError: the arrays are not trees, or too large for the block layout.
     """
-    offs, L_all, R_all, F_all, TH_all, V_all, D_all = [], [], [], [], [], [], []
-    o = 0
-    max_depth = 0
-    for t in trees:
-        depth, reach = _tree_depths(t["left"], t["right"])
-        max_depth = max(max_depth, int(depth.max()))
-        offs.append(o)
-        l = np.where(t["left"] >= 0, t["left"] + o, -1)
-        r = np.where(t["right"] >= 0, t["right"] + o, -1)
-        L_all.append(l), R_all.append(r), F_all.append(t["feature"]), TH_all.append(t["threshold"])
-        V_all.append(t["value"]), D_all.append(np.where(reach, depth, -1))
-        o += t["left"].shape[0]
-    left, right = np.concatenate(L_all), np.concatenate(R_all)
-    feat, thr = np.concatenate(F_all), np.concatenate(TH_all).astype(np.float32)
-    value = np.concatenate(V_all).astype(np.float32)
-    depth = np.concatenate(D_all)
-    tree_of = np.concatenate([np.full(t["left"].shape[0], i) for i, t in enumerate(trees)])
-    roots = np.array(offs, dtype=np.int64)
-    if block_depth is None:
-        n_steps = max(1, -(-max_depth // 5)) if max_depth > 0 else 0
-        L = max(1, -(-max_depth // n_steps)) if n_steps else 1
-    else:
-        L = int(block_depth)
-        if L < 1:
-            raise RuntimeBuildError(f"block_depth must be >= 1, got {L}")
-        n_steps = -(-max_depth // L)
-    S = 2 ** L - 1
-    internal = (left >= 0) & (depth >= 0)
-    is_leaf = (left < 0) & (depth >= 0)
-    block_nodes = np.nonzero(internal & (depth % L == 0))[0]
-    leaf_nodes = np.nonzero(is_leaf)[0]
-    nb = int(block_nodes.shape[0])
-    base = (S + 1) * nb
-    node_block = np.full(left.shape[0], -1, dtype=np.int64)
-    node_block[block_nodes] = np.arange(nb)
-    node_leaf = np.full(left.shape[0], -1, dtype=np.int64)
-    node_leaf[leaf_nodes] = np.arange(leaf_nodes.shape[0])
-
-    def target(n: np.ndarray) -> np.ndarray:
-        return np.where(left[n] >= 0, node_block[n], base + node_leaf[n])
-
-    slots = np.zeros((nb, 2 * S + 1), dtype=np.int64)
-    slots[:, 0] = block_nodes
-    bfeat = np.zeros((nb + 1, S), dtype=np.int64)
-    bthr = np.full((nb + 1, S), np.inf, dtype=np.float32)
-    for h in range(S):
-        n = slots[:, h]
-        inner = left[n] >= 0
-        slots[:, 2 * h + 1] = np.where(inner, left[n], n)
-        slots[:, 2 * h + 2] = np.where(inner, right[n], n)
-        bfeat[:nb, h] = np.where(inner, feat[n], 0)
-        bthr[:nb, h] = np.where(inner, thr[n], np.inf)
-    exits = slots[:, S:]  # (nb, S + 1) nodes at relative depth L (or leaves above it)
-    if nb and (left[exits] >= 0).any():
-        bad = exits[left[exits] >= 0]
-        if not (depth[bad] % L == 0).all():
-            raise RuntimeBuildError("internal block exit is not at a block boundary")
-    bexit = np.zeros(base + leaf_nodes.shape[0], dtype=np.int64)
-    if nb:
-        bexit[:base] = target(exits).T.reshape(-1)  # [e * nb + b]
-    bexit[base:] = base + np.arange(leaf_nodes.shape[0])
-    path = np.zeros((S, S + 1), dtype=np.float32)
-    bias = np.zeros(S + 1, dtype=np.float32)
-    for e in range(S + 1):
-        h = S + e
-        while h > 0:
-            p = (h - 1) // 2
-            if h == 2 * p + 2:
-                path[p, e] = 1.0
-            else:
-                path[p, e] = -1.0
-                bias[e] += 1.0
-            h = p
-    return {
-        "L": L, "n_blocks": nb, "base": base, "n_steps": n_steps, "max_depth": max_depth,
-        "bfeat": torch.from_numpy(bfeat), "bthr": torch.from_numpy(bthr), "bexit": torch.from_numpy(bexit),
-        "roots": torch.from_numpy(target(roots)), "path": torch.from_numpy(path), "path_bias": torch.from_numpy(bias),
-        "leaf_value": torch.from_numpy(value[leaf_nodes]), "leaf_tree": torch.from_numpy(tree_of[leaf_nodes]),
-    }
+    try:
+        return build_tree_tables(trees, block_depth, RUNTIME_MAX_BLOCK_DEPTH)
+    except ForestError as e:
+        raise RuntimeBuildError(str(e)) from None
 
 
 # ---------------------------------------------------------------------------- kinematics
@@ -565,11 +447,8 @@ class FastStage(nn.Module):
     width: int
     n_trees: int
     n_out: int
-    S: int
-    L: int
-    n_blocks: int
-    base: int
-    n_blocks_path: int
+    block_depth: int
+    n_block_steps: int
     small_batch: int
     n_probes: int
     n_feat: int
@@ -638,42 +517,25 @@ class FastStage(nn.Module):
         # forest tables (kind 0) / linear weights (kind 1); empty where unused
         self.n_trees = 0
         self.n_out = 0
-        self.S = 1
-        self.L = 1
-        self.n_blocks = 0
-        self.base = 0
-        self.n_blocks_path = 0
-        for k, dt in (("bfeat", torch.long), ("bthr", torch.float32), ("bexit", torch.long), ("roots", torch.long),
-                      ("f0", torch.long), ("t0", torch.float32), ("f0_ts", torch.long), ("t0_ts", torch.float32),
-                      ("path", torch.float32), ("path_t", torch.float32),
-                      ("path_bias", torch.float32), ("leaf_value", torch.float32), ("out_map", torch.float32),
+        self.block_depth = 1
+        self.n_block_steps = 0
+        for k, dt in (("blk_feature", torch.int32), ("blk_threshold", torch.float32), ("blk_exit", torch.int32),
+                      ("root_row", torch.long), ("root_feature", torch.int32), ("root_threshold", torch.float32),
+                      ("score", torch.float32), ("leaf_value", torch.float32), ("out_map", torch.float32),
                       ("lin_w_x", torch.float32), ("lin_b", torch.float32), ("lin_dofs", torch.long),
                       ("lin_beta", torch.float32)):
             self.register_buffer(k, torch.zeros(0, dtype=dt))
 
     @torch.jit.unused
-    def set_forest(self, tables: Dict[str, Any], out_map: Tensor) -> None:
-        """Install block tables and the (trees * D, 38) output map."""
-        self.n_trees = int(tables["roots"].shape[0])
-        self.L = int(tables["L"])
-        self.S = 2 ** self.L - 1
-        self.n_blocks = int(tables["n_blocks"])
-        self.base = int(tables["base"])
-        self.n_blocks_path = int(tables["n_steps"])
-        self.n_out = int(tables["leaf_value"].shape[1])
-        self.bfeat = tables["bfeat"]
-        self.bthr = tables["bthr"]
-        self.bexit = tables["bexit"]
-        self.roots = tables["roots"]
-        r0 = tables["roots"].clamp(max=self.n_blocks)
-        self.f0 = tables["bfeat"][r0].reshape(-1).contiguous()
-        self.t0 = tables["bthr"][r0].reshape(-1, 1).contiguous()
-        self.f0_ts = tables["bfeat"][r0].contiguous()
-        self.t0_ts = tables["bthr"][r0].contiguous()
-        self.path = tables["path"]
-        self.path_t = tables["path"].t().contiguous()
-        self.path_bias = tables["path_bias"]
-        self.leaf_value = tables["leaf_value"]
+    def set_forest(self, tables: TreeTables, out_map: Tensor) -> None:
+        """Install the tree tables (`ops.trees`) and the (trees * D, 38) output map."""
+        self.n_trees = tables.n_trees
+        self.block_depth = int(tables.block_depth)
+        self.n_block_steps = int(tables.n_steps)
+        self.n_out = int(tables.leaf_value.shape[1])
+        for k, v in tables.block_tensors().items():
+            setattr(self, k, v)
+        self.leaf_value = torch.from_numpy(tables.leaf_value).float().contiguous()
         self.out_map = out_map.float().contiguous()
 
     @torch.jit.unused
@@ -763,63 +625,21 @@ class FastStage(nn.Module):
         B = q.shape[0]
         return self.probe(self.frames(q, zb, False), depth.reshape(B, -1), False)
 
-    def _leaves_blocks(self, X: Tensor) -> Tensor:
-        """Leaf state (B * T,) by evaluating each tree's current block at once (small batches)."""
-        B = X.shape[0]
-        T = self.n_trees
-        S = self.S
-        if B == 1:
-            # X (1, U): flat feature index = column; every state is (T,) and every matrix 2-D
-            x = torch.take(X, self.f0_ts)
-            ex = torch.addmm(self.path_bias, (x > self.t0_ts).to(X.dtype), self.path).argmax(1)
-            ids = torch.take(self.bexit, torch.add(self.roots, ex, alpha=self.n_blocks))
-            for _ in range(self.n_blocks_path - 1):
-                r = ids.clamp(max=self.n_blocks)
-                bits = (torch.take(X, self.bfeat.index_select(0, r)) > self.bthr.index_select(0, r)).to(X.dtype)
-                ex = torch.addmm(self.path_bias, bits, self.path).argmax(1)
-                ids = torch.take(self.bexit, torch.add(ids, ex, alpha=self.n_blocks))
-            return ids
-        x = X.index_select(1, self.f0).view(B, T, S)
-        ex = torch.matmul((x > self.t0.view(T, S)).to(X.dtype), self.path).add_(self.path_bias).argmax(-1)
-        ids = torch.take(self.bexit, torch.add(self.roots, ex, alpha=self.n_blocks)).view(B * T)
-        for _ in range(self.n_blocks_path - 1):
-            r = ids.clamp(max=self.n_blocks)
-            x = X.gather(1, self.bfeat.index_select(0, r).view(B, T * S)).view(B * T, S)
-            bits = (x > self.bthr.index_select(0, r)).to(X.dtype)
-            ex = torch.addmm(self.path_bias, bits, self.path).argmax(1)
-            ids = torch.take(self.bexit, torch.add(ids, ex, alpha=self.n_blocks))
-        return ids
-
-    def _leaves_walk(self, X: Tensor) -> Tensor:
-        """Leaf state (B * T,) by walking the blocks one level at a time (large batches)."""
-        B = X.shape[0]
-        T = self.n_trees
-        S = self.S
-        ids = self.roots.expand(B, T)
-        for _ in range(self.n_blocks_path):
-            # 1-based heap index h1 (children 2 h1 and 2 h1 + 1): one op per level to descend
-            r1 = ids.clamp(max=self.n_blocks) * S - 1
-            h1 = torch.ones_like(r1)
-            for _l in range(self.L):
-                n = r1 + h1
-                go = X.gather(1, torch.take(self.bfeat, n)) > torch.take(self.bthr, n)
-                h1 = torch.add(go, h1, alpha=2)
-            ids = torch.take(self.bexit, torch.add(ids, h1 - (S + 1), alpha=self.n_blocks))
-        return ids.reshape(B * T)
-
     def leaves(self, X: Tensor) -> Tensor:
-        """(B * T,) leaf state of every tree (sample-major) for features X (B, U)."""
-        B = X.shape[0]
-        if self.n_blocks_path == 0:
-            return self.roots.repeat(B)
-        if B <= self.small_batch:
-            return self._leaves_blocks(X)
-        return self._leaves_walk(X)
+        """(B * T,) leaf id of every tree (sample-major) for features X (B, U).
+
+        Batches up to `small_batch` test every node of a block at once, larger ones walk
+        the blocks level by level (`ops.trees`; both give the same ids).
+        """
+        return block_leaf_ids(X, self.blk_feature, self.blk_threshold, self.blk_exit, self.root_row,
+                              self.root_feature, self.root_threshold, self.score, self.block_depth,
+                              self.n_block_steps,
+                              use_block_matmul(X.shape[0] * self.n_trees, self.small_batch * self.n_trees))
 
     def update(self, q: Tensor, ids: Tensor) -> Tensor:
         """q + sum over trees of beta / T * leaf value, mapped onto the stage's DOF."""
         B = q.shape[0]
-        vals = self.leaf_value.index_select(0, ids - self.base).view(B, self.n_trees * self.n_out)
+        vals = self.leaf_value.index_select(0, ids).view(B, self.n_trees * self.n_out)
         return torch.addmm(q, vals, self.out_map)
 
     def forward(self, q: Tensor, zb: Tensor, depth_flat: Tensor, padded: bool) -> Tensor:
@@ -936,21 +756,19 @@ class FastCascade(nn.Module):
         stages = list(model.stages)
         info = []
         for st in stages:
-            reg = st.regressor
-            kind = type(reg).__name__
-            if kind == "LinearStageRegressor":
+            tables = _runtime_tables(st.regressor)
+            if isinstance(tables, LinearTables):
                 used = torch.arange(st.joint_a.shape[0])
                 trees = None
             else:
-                trees = forest_arrays(reg)
-                used = torch.from_numpy(np.unique(np.concatenate(
-                    [t["feature"][t["left"] >= 0] for t in trees] + [np.zeros(0, dtype=np.int64)])))
+                trees = tables
+                used = torch.from_numpy(trees.trees.used_features())
             anchors = sorted(set(st.joint_a[used].tolist()) | set(st.joint_b[used].tolist()))
             reads = _stage_reads(skel, anchors)
             writes = set(st.dofs.tolist())
             mode = (int(getattr(st, "feature_mode", 0)), float(getattr(st, "feature_clip", 0.5)))
-            info.append({"stage": st, "trees": trees, "used": used, "anchors": anchors, "reads": reads,
-                         "writes": writes, "linear": trees is None, "mode": mode})
+            info.append({"stage": st, "trees": trees, "tables": tables, "used": used, "anchors": anchors,
+                         "reads": reads, "writes": writes, "linear": trees is None, "mode": mode})
         if fuse:
             levels = stage_schedule(skel, [(i["reads"], i["writes"]) for i in info])
             groups: List[List[int]] = []
@@ -1029,28 +847,35 @@ class FastCascade(nn.Module):
         stage = FastStage(1 if linear else 0, fk, fk_pad, probe_rows, A.reshape(4 * na, 2 * U), self.height,
                           self.width, small_batch, mode, clip, groups)
         if linear:
-            st = parts[0]["stage"]
-            stage.set_linear(st.regressor.weight, st.regressor.bias, st.dofs, st.beta)
+            st, lin = parts[0]["stage"], parts[0]["tables"]
+            if float(lin.clip) != 10.0:
+                raise RuntimeBuildError(f"linear stage regressors must clamp features to +-10, got clip={lin.clip}")
+            stage.set_linear(lin.weight, lin.bias, st.dofs, st.beta)
             return stage
-        trees_all = []
-        d_max = max(int(p["trees"][0]["value"].shape[1]) for p in parts)
-        n_trees_all = sum(len(p["trees"]) for p in parts)
+        trees_all = TreeArrays([], [], [], [], [])
+        d_max = max(p["trees"].out_dim for p in parts)
+        n_trees_all = sum(p["trees"].trees.n_trees for p in parts)
         out_map = torch.zeros(n_trees_all * d_max, self.n_dof, dtype=torch.float64)
         t_index = 0
         for p, fb in zip(parts, feat_base):
-            st = p["stage"]
+            st, ft = p["stage"], p["trees"]
             remap = np.zeros(int(st.joint_a.shape[0]), dtype=np.int64)
             remap[p["used"].numpy()] = np.arange(int(p["used"].numel())) + fb
             beta = float(st.beta)
             dofs = st.dofs.tolist()
-            for t in p["trees"]:
-                f = np.where(t["left"] >= 0, remap[np.clip(t["feature"], 0, None)], 0)
-                v = t["value"]
+            tr = ft.trees
+            for i in range(tr.n_trees):
+                left = tr.left[i]
+                v = tr.value[i].astype(np.float32)
                 if v.shape[1] < d_max:
                     v = np.concatenate([v, np.zeros((v.shape[0], d_max - v.shape[1]), np.float32)], 1)
-                trees_all.append(dict(t, feature=f, value=v))
+                trees_all.left.append(left)
+                trees_all.right.append(tr.right[i])
+                trees_all.feature.append(np.where(left >= 0, remap[np.clip(tr.feature[i], 0, None)], -2))
+                trees_all.threshold.append(tr.threshold[i].astype(np.float32))
+                trees_all.value.append(v)
                 for c, dof in enumerate(dofs):
-                    out_map[t_index * d_max + c, dof] = beta * t["scale"]
+                    out_map[t_index * d_max + c, dof] = beta * ft.tree_weight[i]
                 t_index += 1
         tables = block_tables(trees_all, block_depth)
         # rows of leaf values are per leaf; the output map is per (tree, column): gather

@@ -22,13 +22,14 @@ import logging
 import os
 import time
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Union
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from .. import BACKGROUND
+from ..learners.protocol import Learner, OOBLearner, StageRegressor, supports_oob
 
 log = logging.getLogger(__name__)
 
@@ -565,15 +566,19 @@ class CascadeModule:
 class _ReportingLearner:
     """The learner, reporting to the progress bar when a stage's forest fit starts and ends.
 
-    It forwards `fit(X, Y, seed=...)` and, when the learner has it, `fit_oob`; results
-    are the wrapped learner's own.
+    It forwards `fit(X, Y, seed)`; wrapping an `OOBLearner` gives a `_ReportingOOBLearner`,
+    which forwards `fit_oob` too, so the wrapper implements exactly the protocols of the
+    learner it wraps. Results are the wrapped learner's own.
     """
 
-    def __init__(self, learner: Any, report: Callable[[str, int, int], None]) -> None:
+    def __new__(cls, learner: Learner, report: Callable[[str, int, int], None]) -> "_ReportingLearner":
+        if cls is _ReportingLearner and supports_oob(learner):
+            cls = _ReportingOOBLearner
+        return super().__new__(cls)
+
+    def __init__(self, learner: Learner, report: Callable[[str, int, int], None]) -> None:
         self.learner = learner
         self.report = report
-        if hasattr(learner, "fit_oob"):
-            self.fit_oob = self._fit_oob
 
     def _reported(self, fit: Callable[[], Any], X: Tensor, Y: Tensor) -> Any:
         self.report(f"fit {type(self.learner).__name__} on {X.shape[0]}x{X.shape[1]} -> {Y.shape[1]}", 1, 3)
@@ -581,12 +586,16 @@ class _ReportingLearner:
         self.report("line search + validation", 2, 3)
         return out
 
-    def fit(self, X: Tensor, Y: Tensor, seed: int = 0):
-        from ..model.cascade import _fit_learner
+    def fit(self, X: Tensor, Y: Tensor, seed: int = 0) -> StageRegressor:
+        return self._reported(lambda: self.learner.fit(X, Y, seed=seed), X, Y)
 
-        return self._reported(lambda: _fit_learner(self.learner, X, Y, seed), X, Y)
 
-    def _fit_oob(self, X: Tensor, Y: Tensor, seed: int = 0):
+class _ReportingOOBLearner(_ReportingLearner):
+    """`_ReportingLearner` of an `OOBLearner`."""
+
+    learner: OOBLearner
+
+    def fit_oob(self, X: Tensor, Y: Tensor, seed: int = 0) -> Tuple[StageRegressor, Tensor]:
         return self._reported(lambda: self.learner.fit_oob(X, Y, seed=seed), X, Y)
 
 

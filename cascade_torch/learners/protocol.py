@@ -1,0 +1,149 @@
+"""What a weak learner is, and what its fitted stage regressor hands to the cascade and the runtime.
+
+A **learner** fits one cascade stage: ``fit(X (N, F) float32, Y (N, D) float32, seed)``
+returns a fitted **stage regressor**. A learner that can also predict every training
+row with only the members that did not see it (a bootstrap forest) implements
+``fit_oob`` too (``OOBLearner``); the cascade's ``state_update="oob"`` needs one.
+
+A **stage regressor** is an ``nn.Module`` that scripts with ``torch.jit.script`` and
+whose ``forward(x (B, F) float32) -> (B, D) float32`` is the stage's direction. It
+declares three more things, so that neither the cascade nor the runtime reads its
+private state:
+
+- ``scale_outputs_(scale (D,))``: multiply every output column in place (a fit on
+  column-weighted targets is turned back into the stage's units);
+- ``runtime_tables()``: a typed record of what it computes, in a form the runtime
+  can pack (``ForestTables``: trees whose weighted leaf values are summed;
+  ``LinearTables``: ``clamp(x) @ W + b``);
+- its checkpoint: ``state_dict()`` tensors plus JSON ``checkpoint_meta()``, rebuilt by
+  the class method ``from_checkpoint(tensors, meta)``; classes are found by name
+  through ``register_stage_regressor``.
+
+A new learner therefore needs only a class implementing these, registered once; the
+cascade and the runtime stay as they are.
+"""
+
+from dataclasses import dataclass
+from typing import Any, Dict, Protocol, Tuple, Type, TypeVar, Union, runtime_checkable
+
+import numpy as np
+from torch import Tensor
+
+from ..ops.trees import TreeArrays
+
+__all__ = ["ForestTables", "LinearTables", "RuntimeTables", "StageRegressor", "Learner", "OOBLearner",
+           "supports_oob", "register_stage_regressor", "stage_regressor_class", "stage_regressor_kinds"]
+
+ArrayLike = Union[np.ndarray, Tensor]
+
+
+@dataclass(frozen=True)
+class ForestTables:
+    """A fitted forest for the runtime: ``out(x) = sum_t tree_weight[t] * value_t(leaf_t(x))``.
+
+    Attributes:
+        trees: per-tree scikit-learn arrays (``TreeArrays``): thresholds float32
+            (``x <= t`` goes left), values (n_nodes, D) float32 (leaf rows meaningful).
+        tree_weight: (T,) factor on each tree's leaf value (1 / T for a mean).
+        n_features: F, input columns the feature indices refer to.
+    """
+
+    trees: TreeArrays
+    tree_weight: Tuple[float, ...]
+    n_features: int
+
+    @property
+    def out_dim(self) -> int:
+        return int(self.trees.value[0].shape[1])
+
+
+@dataclass(frozen=True)
+class LinearTables:
+    """A fitted linear regressor for the runtime: ``out(x) = clamp(x, -clip, clip) @ weight + bias``.
+
+    Attributes:
+        weight: (F, D) float32.
+        bias: (D,) float32.
+        clip: features are clamped to ``[-clip, clip]`` first.
+    """
+
+    weight: Tensor
+    bias: Tensor
+    clip: float
+
+
+RuntimeTables = Union[ForestTables, LinearTables]
+
+
+@runtime_checkable
+class StageRegressor(Protocol):
+    """A fitted weak learner of one stage (an ``nn.Module``; see the module docstring)."""
+
+    def __call__(self, x: Tensor) -> Tensor:
+        """(B, F) float32 features -> (B, D) float32 direction."""
+        ...
+
+    def scale_outputs_(self, scale: Tensor) -> "StageRegressor":
+        """Multiply every output column by ``scale`` (D,) in place; returns self."""
+        ...
+
+    def runtime_tables(self) -> RuntimeTables:
+        """What the regressor computes, as a record the runtime packs."""
+        ...
+
+    def checkpoint_meta(self) -> Dict[str, Any]:
+        """JSON-able keywords ``from_checkpoint`` needs besides ``state_dict()``."""
+        ...
+
+
+@runtime_checkable
+class Learner(Protocol):
+    """What the cascade trainer calls once per stage."""
+
+    def fit(self, X: ArrayLike, Y: ArrayLike, seed: int) -> StageRegressor:
+        """Fit on (N, F) features and (N, D) targets with this stage's seed."""
+        ...
+
+
+@runtime_checkable
+class OOBLearner(Learner, Protocol):
+    """A learner that also returns out-of-bag predictions of its training rows."""
+
+    def fit_oob(self, X: ArrayLike, Y: ArrayLike, seed: int) -> Tuple[StageRegressor, Tensor]:
+        """Like ``fit``, plus (N, D) float32 predictions of each row by the members that did not see it."""
+        ...
+
+
+def supports_oob(learner: Any) -> bool:
+    """Whether ``learner`` implements ``fit_oob`` (``OOBLearner``)."""
+    return callable(getattr(learner, "fit_oob", None))
+
+
+# --------------------------------------------------------------------------- checkpoint kinds
+
+_KINDS: Dict[str, Type[Any]] = {}
+_T = TypeVar("_T", bound=type)
+
+
+def register_stage_regressor(cls: _T) -> _T:
+    """Class decorator: checkpoints name the regressor by ``cls.__name__`` and rebuild it with
+    ``cls.from_checkpoint(tensors, meta)``."""
+    if not callable(getattr(cls, "from_checkpoint", None)):
+        raise TypeError(f"{cls.__name__} has no from_checkpoint(tensors, meta) class method")
+    _KINDS[cls.__name__] = cls
+    return cls
+
+
+def stage_regressor_class(kind: str) -> Type[Any]:
+    """The registered class of checkpoint kind ``kind``.
+
+    Raises:
+        KeyError: no class of that name is registered.
+    """
+    return _KINDS[kind]
+
+
+def stage_regressor_kinds() -> Tuple[str, ...]:
+    """Names of the registered stage regressor classes."""
+    return tuple(_KINDS)
+
