@@ -11,14 +11,8 @@ from cascade_torch.data.compact import CompactDepth
 from cascade_torch.evaluation.metrics import pose_metrics
 from cascade_torch.io.checkpoint import CheckpointError
 from cascade_torch.learners.forest import ForestLearner
-from cascade_torch.model.cascade import (
-    CascadeConfig,
-    CascadedPoseRegressor,
-    CascadeFitter,
-    FrameSet,
-    LinearLearner,
-    fit_cascade,
-)
+from cascade_torch.model.cascade import CascadeConfig, CascadedPoseRegressor, CascadeFitter, FrameSet, fit_cascade
+from cascade_torch.learners.linear import LinearLearner
 from cascade_torch.render.raster import render
 from cascade_torch.skeleton.definition import Skeleton
 

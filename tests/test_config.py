@@ -8,12 +8,9 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from cascade_torch.config.validate import (
-    ConfigError,
-    skeleton_signature,
-    validate_evaluate_config,
-    validate_train_config,
-)
+from cascade_torch.config.validate import validate_evaluate_config, validate_train_config
+from cascade_torch.config.constraints import ConfigError
+from cascade_torch.skeleton.definition import skeleton_signature
 from cascade_torch.mocap import default_data_dir
 
 CONF = str(Path(__file__).resolve().parents[1] / "conf")

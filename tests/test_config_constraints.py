@@ -53,7 +53,8 @@ def test_one_message_form_naming_the_key():
 
 def test_the_same_table_checks_every_component():
     from cascade_torch.baselines.body_parts import BodyPartsError, sample_offsets
-    from cascade_torch.learners.forest import ForestError, ForestLearner
+    from cascade_torch.learners.forest import ForestLearner
+    from cascade_torch.ops.trees import ForestError
     from cascade_torch.model.cascade import CascadeConfig
 
     with pytest.raises(ConfigError, match="CascadeConfig.init_points: expected an integer >= 1, got 0"):

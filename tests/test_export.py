@@ -11,7 +11,7 @@ import torch
 from cascade_torch import BACKGROUND
 from cascade_torch.testing.synthetic import synthetic_model
 from cascade_torch.cli.export import main
-from cascade_torch.runtime.export import CONFIG_FILE, META_FILE, read_metadata, sample_frames
+from cascade_torch.runtime.export import CONFIG_FILE, read_metadata, sample_frames
 
 TOL = 1e-5
 

@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 import torch
 
-from cascade_torch import BACKGROUND
 from cascade_torch.testing.synthetic import synthetic_model
 from cascade_torch.runtime.export import export, sample_frames
 from cascade_torch.cli.infer import main

@@ -6,8 +6,8 @@ import torch
 from cascade_torch import BACKGROUND
 from cascade_torch.camera.pinhole import Camera
 from cascade_torch.data.compact import CompactDepth
-from cascade_torch.model.init import (DEFAULT_ROOT, fit_root_offset, foreground_points, initial_pose, mean_shift,
-                                root_mode)
+from cascade_torch.model.init import DEFAULT_ROOT, fit_root_offset, foreground_points, initial_pose, root_mode
+from cascade_torch.ops.foreground import mean_shift
 from cascade_torch.render.raster import render
 from cascade_torch.skeleton.definition import Skeleton
 

@@ -12,14 +12,8 @@ from sklearn.ensemble import ExtraTreesRegressor, GradientBoostingRegressor, Ran
 from sklearn.tree import DecisionTreeRegressor
 
 from cascade_torch.learners import ForestLearner as ExportedLearner
-from cascade_torch.learners.forest import (
-    FlatForest,
-    ForestError,
-    ForestLearner,
-    _score_matrix,
-    fit_forest,
-    floor_to_float32,
-)
+from cascade_torch.learners.forest import FlatForest, ForestLearner, fit_forest
+from cascade_torch.ops.trees import ForestError, floor_to_float32, path_score_matrix
 
 N_FEATURES = 12
 
@@ -141,7 +135,7 @@ def test_block_depths_agree(block_depth):
 
 def test_score_matrix_picks_the_reached_exit():
     k = 3
-    m = torch.from_numpy(_score_matrix(k))
+    m = torch.from_numpy(path_score_matrix(k))
     for code in range(2 ** (2**k - 1)):
         bits = torch.tensor([1.0] + [float((code >> i) & 1) for i in range(2**k - 1)])  # slot 0 always 1
         h = 1

@@ -39,7 +39,8 @@ def dm(tmp_path_factory):
 
 
 def _module(stages=(1, 1, 1)):
-    from cascade_torch.model.cascade import CascadeConfig, LinearLearner
+    from cascade_torch.model.cascade import CascadeConfig
+    from cascade_torch.learners.linear import LinearLearner
 
     # ridge regression has no out-of-bag predictions: in-sample updates (conf/'s default is oob)
     cfg = CascadeConfig(root_stages=stages[0], torso_stages=stages[1], limb_stages=stages[2], n_features=24,
@@ -178,7 +179,7 @@ def test_normalise_stage_logs_and_thresholds():
 
 def test_reporting_learner_forwards_out_of_bag_fits():
     from cascade_torch.learners.forest import ForestLearner
-    from cascade_torch.model.cascade import LinearLearner
+    from cascade_torch.learners.linear import LinearLearner
     from cascade_torch.training.module import _ReportingLearner
 
     seen = []

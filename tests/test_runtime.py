@@ -6,14 +6,15 @@ import torch
 
 from cascade_torch import BACKGROUND
 from cascade_torch.testing.synthetic import synthetic_model
-from cascade_torch.model.cascade import CascadedPoseRegressor, LinearStageRegressor, Stage
+from cascade_torch.model.cascade import CascadedPoseRegressor, Stage
+from cascade_torch.learners.linear import LinearStageRegressor
 from cascade_torch.camera.pinhole import Camera
 from cascade_torch.runtime.export import sample_frames
 from cascade_torch.model.features import sample_features
-from cascade_torch.model.init import foreground_points, mean_shift, mean_shift_cm
-from cascade_torch.runtime.compile import (FastCascade, RuntimeBuildError, check_fk_plan, compose_affine,
-                                   fk_plan, foreground_points_fast,
-                                   grid_rays)
+from cascade_torch.model.init import foreground_points
+from cascade_torch.ops.foreground import mean_shift, mean_shift_cm
+from cascade_torch.runtime.compile import FastCascade, RuntimeBuildError, check_fk_plan, compose_affine, fk_plan, foreground_points_fast
+from cascade_torch.ops.foreground import grid_rays
 from cascade_torch.skeleton.definition import Skeleton
 
 TOL = 1e-5

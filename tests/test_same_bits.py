@@ -16,7 +16,8 @@ from torch import Tensor, nn
 
 from cascade_torch.evaluation.scoring import evaluate_model
 from cascade_torch.learners.forest import ForestLearner
-from cascade_torch.model.cascade import CascadeConfig, LinearLearner
+from cascade_torch.model.cascade import CascadeConfig
+from cascade_torch.learners.linear import LinearLearner
 from cascade_torch.training.datamodule import DepthDataModule
 from cascade_torch.training.loading import load_model
 from cascade_torch.training.module import CascadeModule

@@ -87,7 +87,7 @@ def test_sigkill_after_first_checkpoint_then_resume_is_byte_identical(full_run, 
     # Resuming with another setting is refused before any work, naming the key (in-process: cheaper).
     from hydra import compose, initialize_config_dir
 
-    from cascade_torch.config.validate import ConfigError
+    from cascade_torch.config.constraints import ConfigError
     from cascade_torch.training.train import train
 
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):

@@ -15,7 +15,7 @@ def main() -> None:
     """CLI entry (Hydra)."""
     import hydra
 
-    from ..config.validate import ConfigError
+    from ..config.constraints import ConfigError
     from ..evaluation.metrics import summary_text
 
     @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="evaluate")

@@ -32,7 +32,7 @@ def main() -> None:
     """CLI entry (Hydra)."""
     import hydra
 
-    from ..config.validate import ConfigError
+    from ..config.constraints import ConfigError
 
     @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="train")
     def _run(cfg: DictConfig) -> Optional[float]:

@@ -7,9 +7,10 @@ renders their poses into a dataset folder (`python -m cascade_torch.data.build
 `DepthDataset`, the reader with the clip-held-out and random-frame splits.
 """
 
+from .clips import Clip, ClipSource
 from .dataset import DatasetError, DatasetWriter, DepthDataset, clip_split, random_frame_split
 from .procedural import ProceduralSource, body_bounds, generate_clip
-from .sources import Clip, ClipSource, MocapFolderSource, make_source, shared_data_dir
+from .sources import MocapFolderSource, make_source, shared_data_dir
 
 __all__ = [
     "Clip",

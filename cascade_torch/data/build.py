@@ -53,12 +53,13 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torch import Tensor
 
-from ..skeleton.body import BodyModel, BodySampler
 from ..camera.pinhole import Camera
+from ..skeleton.body import BodyModel, BodySampler
 from ..skeleton.definition import Skeleton
+from .clips import Clip, ClipSource
 from .dataset import DatasetWriter, encode_frames
 from .procedural import body_bounds
-from .sources import Clip, ClipSource, make_source
+from .sources import make_source
 
 __all__ = ["BuildConfigError", "build", "heights_above_floor", "place", "select_frames", "main"]
 

@@ -120,7 +120,8 @@ def evaluate(cfg: DictConfig, overrides: Optional[List[str]] = None) -> Dict[str
     """
     import torch
 
-    from ..config.validate import ConfigError, check_data, validate_evaluate_config
+    from ..config.validate import check_data, validate_evaluate_config
+    from ..config.constraints import ConfigError
     from ..io.atomic import atomic_write_bytes
     from ..training.datamodule import DepthDataModule
     from ..training.train import per_joint_table, torch_threads

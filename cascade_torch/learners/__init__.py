@@ -8,10 +8,20 @@ paper's learner is the hard random forest of ``forest.py``; ``linear.py`` is a
 light ridge-regression stand-in.
 """
 
-from .forest import FlatForest, ForestError, ForestLearner, fit_forest
+from ..ops.trees import ForestError
+from .forest import FlatForest, ForestLearner, fit_forest
 from .linear import LinearLearner, LinearStageRegressor
-from .protocol import (ForestTables, Learner, LinearTables, OOBLearner, RuntimeTables, StageRegressor,
-                       register_stage_regressor, stage_regressor_class, supports_oob)
+from .protocol import (
+                       ForestTables,
+                       Learner,
+                       LinearTables,
+                       OOBLearner,
+                       RuntimeTables,
+                       StageRegressor,
+                       register_stage_regressor,
+                       stage_regressor_class,
+                       supports_oob,
+)
 
 __all__ = ["Learner", "OOBLearner", "StageRegressor", "RuntimeTables", "ForestTables", "LinearTables",
            "supports_oob", "register_stage_regressor", "stage_regressor_class", "FlatForest", "ForestError",

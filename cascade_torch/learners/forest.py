@@ -27,9 +27,20 @@ from torch import Tensor, nn
 
 from ..config.constraints import FLAT_FOREST, FOREST, check, check_value, forest_rules
 from ..config.defaults import learner_defaults
-from ..ops.trees import (DEFAULT_MATMUL_MAX_ROWS, DEFAULT_MAX_BLOCK_DEPTH, ForestError, TreeArrays, TreeTables,
-                         block_leaf_ids, block_leaf_ids_matmul, block_leaf_ids_walk, build_tree_tables,
-                         floor_to_float32, path_score_matrix, trees_from_node_tables, use_block_matmul)
+from ..ops.trees import (
+    DEFAULT_MATMUL_MAX_ROWS,
+    DEFAULT_MAX_BLOCK_DEPTH,
+    ForestError,
+    TreeArrays,
+    TreeTables,
+    block_leaf_ids,
+    block_leaf_ids_matmul,
+    block_leaf_ids_walk,
+    build_tree_tables,
+    floor_to_float32,
+    trees_from_node_tables,
+    use_block_matmul,
+)
 from .protocol import ForestTables, register_stage_regressor
 
 __all__ = [
@@ -53,8 +64,6 @@ _BUFFERS = ("children_left", "children_right", "feature", "threshold", "node_cou
 _STRATEGIES: Tuple[str, ...] = FLAT_FOREST["strategy"][0].choices  # type: ignore[union-attr]
 
 # the tables and kernels live in ops.trees (shared with the runtime); old private names kept
-_Trees = TreeArrays
-_score_matrix = path_score_matrix
 
 
 # --------------------------------------------------------------------------- the module

@@ -60,8 +60,8 @@ class LinearStageRegressor(nn.Module):
 class LinearLearner:
     """Fits `LinearStageRegressor` by ridge regression on clamped features.
 
-    Hydra: ``_target_: cascade_torch.learners.linear.LinearLearner`` (the old path
-    ``cascade_torch.model.cascade.LinearLearner`` still works).
+    Hydra: ``_target_: cascade_torch.learners.linear.LinearLearner`` (configs of older runs
+    that name it by its old paths are migrated by `cascade_torch.config.migrate_targets`).
     """
 
     def __init__(self, ridge: float = 1e-3) -> None:

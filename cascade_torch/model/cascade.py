@@ -46,25 +46,17 @@ import torch
 from torch import Tensor, nn
 
 from .. import __version__
-from ..evaluation.metrics import exact_mean, group_errors_cm
 from ..config.constraints import CASCADE, ConfigError, cascade_rules, check
 from ..config.defaults import cascade_defaults
+from ..data.compact import CompactDepth, DepthSource, source_len, source_select
+from ..evaluation.metrics import exact_mean, group_errors_cm
 from ..io.checkpoint import CheckpointError
+from ..learners.protocol import Learner, stage_regressor_class, stage_regressor_kinds, supports_oob
+from ..ops.foreground import mean_shift
+from ..ops.probes import features_from_image, probe_matrix
 from ..skeleton.definition import Skeleton
-from .features import (
-    FEATURE_MODES,
-    CompactDepth,
-    DepthSource,
-    FeatureSpec,
-    _intrinsics,
-    compute_features,
-    features_from_image,
-    probe_matrix,
-    sample_features,
-    source_len,
-    source_select,
-)
-from .init import DEFAULT_ROOT, fit_root_offset, foreground_points, mean_shift, pose_from_mode, root_mode
+from .features import FEATURE_MODES, FeatureSpec, _intrinsics, compute_features, sample_features
+from .init import DEFAULT_ROOT, fit_root_offset, foreground_points, pose_from_mode, root_mode
 from .objectives import (
     FEATURE_FRAMES,
     OBJECTIVES,
@@ -75,9 +67,6 @@ from .objectives import (
     root_frame_from_joints,
     step_loss,
 )
-# the linear learner lives in learners.linear; configs and callers name it here too
-from ..learners.linear import LinearLearner as LinearLearner, LinearStageRegressor as LinearStageRegressor
-from ..learners.protocol import Learner, stage_regressor_class, stage_regressor_kinds, supports_oob
 
 FORMAT = "cascade_torch.cascade"
 FORMAT_VERSION = 1

@@ -27,9 +27,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import torch
 from torch import Tensor
 
-from ..data.compact import CompactDepth, DepthSource, source_len, source_select  # noqa: F401 (re-exported)
-from ..ops.probes import (combine_probes, features_from_image, probe_matrix, probe_points,  # noqa: F401
-                          project_probes, read_image)
+from ..data.compact import CompactDepth, DepthSource, source_len
+from ..ops.probes import combine_probes, probe_matrix, probe_points, project_probes, read_image
 from ..skeleton.definition import DEFAULT_LENGTHS, DEFAULT_RADII, LENGTH_NAMES, RADIUS_NAMES, Skeleton
 
 # --------------------------------------------------------------------------- Eq. 8

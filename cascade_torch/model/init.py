@@ -25,11 +25,11 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor
 
-from .features import _intrinsics
 from ..data.compact import CompactDepth, DepthSource
-from ..ops.foreground import evenly_spaced_ranks, is_foreground, mean_shift, mean_shift_cm, pixel_rays
-from ..ops.foreground import foreground_points as grid_foreground_points, grid_rays
+from ..ops.foreground import evenly_spaced_ranks, grid_rays, is_foreground, mean_shift, mean_shift_cm, pixel_rays
+from ..ops.foreground import foreground_points as grid_foreground_points
 from ..skeleton.definition import Skeleton
+from .features import _intrinsics
 
 DEFAULT_ROOT = (0.0, 0.0, 2.5)
 

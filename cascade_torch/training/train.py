@@ -166,7 +166,7 @@ def train(cfg: DictConfig) -> Dict[str, Any]:
         old = OmegaConf.to_container(OmegaConf.create(ckpt["config"]), resolve=False)
         diff = _config_diff(old, resolved)
         if diff:
-            from ..config.validate import ConfigError
+            from ..config.constraints import ConfigError
 
             raise ConfigError(diff[0], f"differs from the config of the checkpoint {ckpt_path} "
                                        f"(all differing keys: {diff}); resume with the same settings")
