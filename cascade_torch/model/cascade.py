@@ -49,6 +49,7 @@ from .. import __version__
 from ..config.constraints import CASCADE, ConfigError, cascade_rules, check
 from ..config.defaults import cascade_defaults
 from ..data.compact import CompactDepth, DepthSource, source_len, source_select
+from ..data.dataset import DepthDataset
 from ..evaluation.metrics import exact_mean, group_errors_cm
 from ..io.checkpoint import CheckpointError
 from ..learners.protocol import Learner, stage_regressor_class, stage_regressor_kinds, supports_oob
@@ -635,7 +636,11 @@ class FrameSet:
         return FrameSet(source_select(self.depth, rows), self.q_star[rows], self.bones[rows], self.camera, j)
 
 
-def _as_frameset(x: Any) -> Optional[FrameSet]:
+Frames = Union[FrameSet, DepthDataset]
+"""What the fitter trains on: frames in memory, or a dataset split on disk."""
+
+
+def _as_frameset(x: Optional[Frames]) -> Optional[FrameSet]:
     if x is None or isinstance(x, FrameSet):
         return x
     if hasattr(x, "indices") and hasattr(x, "foreground_crops"):
@@ -680,7 +685,7 @@ class CascadeFitter:
         skeleton: default `Skeleton.default()`.
     """
 
-    def __init__(self, cfg: CascadeConfig, learner: Learner, train: Any, val: Any = None,
+    def __init__(self, cfg: CascadeConfig, learner: Learner, train: Frames, val: Optional[Frames] = None,
                  skeleton: Optional[Skeleton] = None) -> None:
         cfg.validate()
         self.cfg = cfg
