@@ -26,7 +26,6 @@ The module is scriptable (`torch.jit.script`), needs nothing from this package o
 scripted, and accepts an optional initial pose (`q_init`, tracking mode).
 """
 
-import math
 import warnings
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
@@ -36,6 +35,8 @@ from torch import Tensor, nn
 
 from .. import BACKGROUND
 from ..model.init import is_foreground, mean_shift_cm, pose_from_mode
+from ..ops.kinematics import (affine_chain, chain_frames_batched, chain_frames_single, chain_inputs,
+                              compose_affine, frame_dofs)
 
 __all__ = ["FastCascade", "FastStage", "RuntimeBuildError", "forest_arrays", "block_tables", "fk_plan",
            "stage_schedule", "compose_affine", "grid_rays", "foreground_points_fast"]
@@ -219,31 +220,15 @@ def block_tables(trees: Sequence[Dict[str, np.ndarray]], block_depth: Optional[i
 
 
 # ---------------------------------------------------------------------------- kinematics
-def _skew(axis: int) -> np.ndarray:
-    e = np.zeros(3)
-    e[axis] = 1.0
-    return np.array([[0.0, -e[2], e[1]], [e[2], 0.0, -e[0]], [-e[1], e[0], 0.0]])
-
-
-def _public_slots(skeleton: nn.Module) -> Tuple[List[List[int]], List[List[int]]]:
-    """Euler slots (DOF index or n_dof, axis) per joint in `joint_names` order.
-
-    The skeleton may keep its slot tables in FK level order (`to_public` maps level
-    rows back to joint order); both layouts are accepted.
-    """
-    rot_dof, rot_axis = skeleton.rot_dof, skeleton.rot_axis
-    if hasattr(skeleton, "to_public"):
-        rot_dof, rot_axis = rot_dof[skeleton.to_public], rot_axis[skeleton.to_public]
-    return rot_dof.tolist(), rot_axis.tolist()
-
-
 def check_fk_plan(skeleton: nn.Module, plan: Dict[str, Any], joints: Sequence[int], tol: float = 1e-4,
                   root_transform: Optional[np.ndarray] = None) -> None:
     """Compare the plan's world frames with `skeleton.frames` on random poses and bodies.
 
+    Both come from the skeleton's one `flat_tree()`; this guards the float32 constants
+    and the node bookkeeping of `fk_plan`.
+
     Raises:
-        RuntimeBuildError: if any frame differs by more than `tol` (a skeleton whose
-        internal tables this builder misreads).
+        RuntimeBuildError: if any frame differs by more than `tol`.
     """
     g = torch.Generator().manual_seed(0)
     B = 4
@@ -252,12 +237,9 @@ def check_fk_plan(skeleton: nn.Module, plan: Dict[str, Any], joints: Sequence[in
     bones = skeleton.default_bones().double() * (1.0 + 0.1 * torch.rand(B, len(skeleton.bone_names), generator=g,
                                                                           dtype=torch.float64))
     R, p = skeleton.frames(q, bones)
-    n = plan["n_nodes"]
-    ang = q[:, plan["node_dof"]]
-    z = torch.cat([torch.sin(ang), torch.cos(ang), q, bones], 1)
-    T = (plan["am"].double() + z @ plan["bigm"].double()).view(B, n, 4, 4)
-    for k in range(plan["n_steps"]):
-        T = T[:, plan["anc"][k]] @ T
+    z = chain_inputs(q, bones, plan["node_dof"])
+    T = chain_frames_batched(z, plan["am_col12"].double(), plan["bigm_t12"].double(), list(plan["anc"]),
+                             plan["n_nodes"])  # (n, 3, 4, B)
     M = torch.eye(4, dtype=torch.float64) if root_transform is None else torch.as_tensor(root_transform).double()
     scale = float(M.abs().max())
     for j in joints:
@@ -265,7 +247,7 @@ def check_fk_plan(skeleton: nn.Module, plan: Dict[str, Any], joints: Sequence[in
         want = torch.cat([R[:, int(j)], p[:, int(j)].unsqueeze(-1)], -1)  # (B, 3, 4)
         want = (M[:3] @ torch.cat([want, torch.tensor([[[0.0, 0.0, 0.0, 1.0]]], dtype=torch.float64).expand(B, 1, 4)],
                                   1))
-        err = float((T[:, nd, :3, :] - want).abs().max()) / scale
+        err = float((T[nd].permute(2, 0, 1) - want).abs().max()) / scale
         if not err <= tol:
             raise RuntimeBuildError(f"fast FK disagrees with Skeleton.frames for joint {skeleton.joint_names[int(j)]!r} "
                                     f"by {err:.3g} (tolerance {tol})")
@@ -273,136 +255,40 @@ def check_fk_plan(skeleton: nn.Module, plan: Dict[str, Any], joints: Sequence[in
 
 def fk_plan(skeleton: nn.Module, joints: Sequence[int], root_transform: Optional[np.ndarray] = None
             ) -> Dict[str, Any]:
-    """An expanded-chain FK program for `joints` and their ancestors.
+    """The skeleton's `ops.kinematics.affine_chain` for `joints`, in the runtime's float32
+    layouts.
 
-    Node 0 is a super-root (identity); with `root_transform` (4, 4) node 1 holds that
-    fixed transform (e.g. the camera matrix, so that world frames come out already
-    projected) and the body hangs below it. Every used Euler slot of a joint is one node
-    (a joint without DOF gets one fixed node), the first node of a joint carrying its
-    bone offset (and, for the root, the root translation). A node's local transform
-    is `am + [sin(q[dof]), cos(q[dof]), q, bones] @ bigm` (Rodrigues:
-    `R(t) = I + K^2 + sin t K - cos t K^2`), and world transforms follow from
-    `n_steps` pointer-doubling products `T = T[anc_k] @ T`.
+    Args:
+        skeleton: anything with `flat_tree()` (a `Skeleton`).
+        joints: public joints whose world frames are wanted.
+        root_transform: optional (4, 4) transform above the root (the camera matrix).
 
     Returns:
         dict: `node_dof` (n,) long, `am` (16 n,), `bigm` (2 n + n_dof + n_bones, 16 n) float32
         (`am_col`: the same as a column; `am_col12` (12 n, 1), `bigm_t12` (12 n, rows of bigm):
         the top three rows of every transform, transposed), `anc` (n_steps, n) long,
-        `joint_node` {joint: node of its world frame}, `n_nodes`.
+        `joint_node` {joint: node of its world frame}, `n_nodes`, `n_steps`.
     """
-    parents = skeleton.parents.tolist()
-    rot_dof, rot_axis = _public_slots(skeleton)
-    n_dof = len(skeleton.dof_names)
-    offset_w = skeleton.offset_w.double().numpy()  # (n_bones, 3 J)
-    n_bones = offset_w.shape[0]
-    need = set()
-    for j in joints:
-        a = int(j)
-        while a >= 0 and a not in need:
-            need.add(a)
-            a = parents[a]
-    # parents before children: sort by depth, then index
-    depth = {}
-    for j in range(len(parents)):
-        d, a = 0, parents[j]
-        while a >= 0:
-            d, a = d + 1, parents[a]
-        depth[j] = d
-    order = sorted(need, key=lambda j: (depth[j], j))
-    node_joint, node_dof, node_axis, node_parent, node_first = [-1], [0], [-1], [0], [False]
-    top = 0
-    if root_transform is not None:
-        node_joint.append(-1), node_dof.append(0), node_axis.append(-1), node_parent.append(0)
-        node_first.append(False)
-        top = 1
-    joint_node: Dict[int, int] = {}
-    for j in order:
-        par_node = top if parents[j] < 0 else joint_node[parents[j]]
-        slots = [(rot_dof[j][s], rot_axis[j][s]) for s in range(3) if rot_dof[j][s] < n_dof]
-        if not slots:
-            slots = [(-1, -1)]
-        for s, (d, ax) in enumerate(slots):
-            node_joint.append(j)
-            node_dof.append(max(d, 0))
-            node_axis.append(ax)
-            node_parent.append(par_node)
-            node_first.append(s == 0)
-            par_node = len(node_joint) - 1
-        joint_node[j] = par_node
-    n = len(node_joint)
-    am = np.zeros((n, 4, 4))
-    # rows: sin (n), cos (n), every q entry (n_dof; only the root translation is used), bones
-    bigm = np.zeros((2 * n + n_dof + n_bones, n, 4, 4))
-    for i in range(n):
-        am[i, 3, 3] = 1.0
-        ax = node_axis[i]
-        if ax < 0:
-            am[i, :3, :3] = np.eye(3)
-        else:
-            K = _skew(ax)
-            K2 = K @ K
-            am[i, :3, :3] = np.eye(3) + K2
-            bigm[i, i, :3, :3] = K
-            bigm[n + i, i, :3, :3] = -K2
-        j = node_joint[i]
-        if j >= 0 and node_first[i]:
-            for r in range(3):
-                bigm[2 * n + n_dof:, i, r, 3] = offset_w[:, 3 * j + r]
-            if parents[j] < 0:
-                for r in range(3):
-                    bigm[2 * n + r, i, r, 3] = 1.0
-    if root_transform is not None:
-        am[1] = np.asarray(root_transform, dtype=np.float64)
-    # pointer doubling: after k steps node i holds the product of its 2^k nearest path nodes
-    node_depth = [0] * n
-    for i in range(1, n):
-        node_depth[i] = node_depth[node_parent[i]] + 1
-    max_depth = max(node_depth)
-    n_steps = int(math.ceil(math.log2(max_depth))) if max_depth > 1 else 0
-    anc = []
-    a = list(node_parent)
-    for _ in range(n_steps):
-        anc.append(list(a))
-        a = [a[a[i]] for i in range(n)]
+    ch = affine_chain(skeleton.flat_tree(), joints,
+                      None if root_transform is None else torch.as_tensor(root_transform, dtype=torch.float64))
+    am = ch.am_row.float()
     return {
-        "node_dof": torch.tensor(node_dof, dtype=torch.long),
-        "am": torch.from_numpy(am.reshape(-1)).float(),
-        "bigm": torch.from_numpy(bigm.reshape(2 * n + n_dof + n_bones, n * 16)).float(),
-        "am_col": torch.from_numpy(am.reshape(n * 16, 1)).float(),
-        # the affine rows only (the last row of every transform is 0 0 0 1), node-major
-        "am_col12": torch.from_numpy(am[:, :3].reshape(n * 12, 1)).float(),
-        "bigm_t12": torch.from_numpy(np.ascontiguousarray(bigm[:, :, :3].reshape(-1, n * 12).T)).float(),
-        "anc": torch.tensor(anc, dtype=torch.long).reshape(n_steps, n),
-        "joint_node": joint_node, "n_nodes": n, "n_steps": n_steps,
+        "node_dof": ch.node_dof,
+        "am": am.reshape(-1),
+        "bigm": ch.bigm.float(),
+        "am_col": am.reshape(-1, 1),
+        "am_col12": ch.am12.float(),
+        "bigm_t12": ch.bigm_t12.float(),
+        "anc": ch.anc,
+        "joint_node": {j: nd for j, nd in enumerate(ch.joint_node.tolist()) if nd >= 0},
+        "n_nodes": ch.n_nodes, "n_steps": ch.n_steps,
     }
-
-
-def compose_affine(A: Tensor, C: Tensor) -> Tensor:
-    """Products `A[i] @ C[i]` of affine transforms stored batch-innermost.
-
-    Args:
-        A, C: (n, 3, 4, B) the top three rows of 4x4 transforms whose last row is 0 0 0 1.
-
-    Returns:
-        (n, 3, 4, B): three broadcast multiply-adds (no 4x4x4 product is materialised).
-    """
-    out = A[:, :, 0:1] * C[:, 0:1]
-    out.addcmul_(A[:, :, 1:2], C[:, 1:2]).addcmul_(A[:, :, 2:3], C[:, 2:3])
-    out[:, :, 3].add_(A[:, :, 3])
-    return out
 
 
 # ---------------------------------------------------------------------------- schedule
 def _stage_reads(skeleton: nn.Module, anchors: Sequence[int]) -> set:
     """DOF whose values change the world frames of `anchors`."""
-    anc = skeleton.ancestor
-    rot_dof, _ = _public_slots(skeleton)
-    n_dof = len(skeleton.dof_names)
-    out = set()
-    for a in anchors:
-        out |= set(torch.nonzero(anc[int(a)] > 0).flatten().tolist())
-        out |= {int(d) for d in rot_dof[int(a)] if int(d) < n_dof}
-    return out
+    return set(frame_dofs(skeleton.flat_tree(), anchors))
 
 
 def stage_schedule(skeleton: nn.Module, stages: Sequence[Tuple[set, set]]) -> List[List[int]]:
@@ -689,21 +575,11 @@ class FastStage(nn.Module):
         Returns:
             (n_nodes, 4, 4, 1) for one frame, (n_nodes, 3, 4, B) (affine rows) for more.
         """
-        B = q.shape[0]
-        ang = q.index_select(1, self.node_dof)
-        z = torch.cat([torch.sin(ang), torch.cos(ang), q, zb], 1)
-        if B == 1:
-            # one frame: a row-vector product for the local transforms (short, wide matmuls
-            # are the fast ones) and a bmm of n 4x4 products per doubling step
-            T1 = torch.addmm(self.am_pad_row if padded else self.am_row, z, self.bigm)
-            T3 = T1.view(self.n_nodes, 4, 4)
-            for k in range(self.n_steps):
-                T3 = torch.bmm(T3.index_select(0, self.anc[k]), T3)
+        z = chain_inputs(q, zb, self.node_dof)
+        if q.shape[0] == 1:
+            T3 = chain_frames_single(z, self.am_pad_row if padded else self.am_row, self.bigm, self.anc, self.n_nodes)
             return T3.view(self.n_nodes, 4, 4, 1)
-        T = torch.addmm(self.am12, self.bigm_t12, z.t()).view(self.n_nodes, 3, 4, B)
-        for k in range(self.n_steps):
-            T = compose_affine(T.index_select(0, self.anc[k]), T)
-        return T
+        return chain_frames_batched(z, self.am12, self.bigm_t12, self.anc, self.n_nodes)
 
     def probe(self, T: Tensor, depth_flat: Tensor, padded: bool) -> Tensor:
         """(B, U) depth differences of the used features (a transposed view), from T.
@@ -1071,16 +947,11 @@ class FastCascade(nn.Module):
         """Joint positions (B, J, 3) of poses q (B, 38) for `bones` (default body if None)."""
         B = q.shape[0]
         zb = self._bones(bones, B)
-        ang = q.index_select(1, self.fk_node_dof)
-        z = torch.cat([torch.sin(ang), torch.cos(ang), q, zb], 1)
+        z = chain_inputs(q, zb, self.fk_node_dof)
         if B == 1:
-            T3 = torch.addmm(self.fk_am_row, z, self.fk_bigm).view(self.fk_nodes, 4, 4)
-            for k in range(self.fk_steps):
-                T3 = torch.bmm(T3.index_select(0, self.fk_anc[k]), T3)
+            T3 = chain_frames_single(z, self.fk_am_row, self.fk_bigm, self.fk_anc, self.fk_nodes)
             return torch.take(T3, self.fk_joint_rows.view(1, self.n_joints, 3))
-        T = torch.addmm(self.fk_am12, self.fk_bigm_t12, z.t()).view(self.fk_nodes, 3, 4, B)
-        for k in range(self.fk_steps):
-            T = compose_affine(T.index_select(0, self.fk_anc[k]), T)
+        T = chain_frames_batched(z, self.fk_am12, self.fk_bigm_t12, self.fk_anc, self.fk_nodes)
         return T.view(self.fk_nodes * 12, B).index_select(0, self.fk_joint_rows12).t().reshape(B, self.n_joints, 3)
 
     def _bones(self, bones: Optional[Tensor], B: int) -> Tensor:

@@ -1,11 +1,12 @@
 """The 38-DOF kinematic skeleton every loss, feature and metric goes through.
 
 `Skeleton` holds the tree of DESIGN.md (root, spine, head, clavicles, arms, legs,
-plus five end sites) as buffers and evaluates forward kinematics, the analytic
-geometric Jacobian and `J^T r` with the pure functions of `kinematics.py`, so it
-scripts with `torch.jit.script`. `Skeleton.chain(bones)` builds the same tree as
-a pytorch-kinematics `Chain` from a generated URDF: that is the reference the
-tensor code is tested against.
+plus five end sites), flattened once by `ops.kinematics.flatten_tree` into buffers
+(`flat_tree()` hands them out as a `KinematicTree`), and evaluates forward
+kinematics, the analytic geometric Jacobian and `J^T r` with the pure kernels of
+`ops/kinematics.py`, so it scripts with `torch.jit.script`. `Skeleton.chain(bones)`
+builds the same tree as a pytorch-kinematics `Chain` from a generated URDF: that is
+the reference the tensor code is tested against.
 
 Conventions: q = 0 is an upright body (head towards -y) facing the camera (front
 towards -z) with the arms hanging along the body, palms inwards; the body's left
@@ -140,6 +141,9 @@ GROUP_JOINTS: Dict[str, List[str]] = {
 }
 
 
+# Skeleton buffers holding the `KinematicTree` tensors: the names of its fields.
+_TREE_BUFFERS: List[str] = [f for f in K.KinematicTree._fields if f not in ("level_parents", "level_sizes")]
+
 # Poses per parallel part of a Jacobian batch (smaller batches run on one thread).
 PARALLEL_MIN_POSES = 16384
 
@@ -200,8 +204,6 @@ class Skeleton(nn.Module):
         parents = [JOINT_NAMES.index(p) if p else -1 for _, p, _, _, _ in _JOINTS]
         rot_dof = torch.full((n_joint, 3), n_dof, dtype=torch.long)
         rot_axis = torch.zeros(n_joint, 3, dtype=torch.long)
-        dof_joint = torch.zeros(n_dof, dtype=torch.long)
-        dof_slot = torch.zeros(n_dof, dtype=torch.long)
         offset_w = torch.zeros(n_bone, n_joint, 3, dtype=torch.float64)
         for j, (_, _, order, dofs, off) in enumerate(_JOINTS):
             # pad the Euler order to a permutation of xyz (unused slots turn by zero)
@@ -209,83 +211,19 @@ class Skeleton(nn.Module):
             for s, ax in enumerate(full):
                 rot_axis[j, s] = "xyz".index(ax)
                 if ax in order:
-                    k = DOF_NAMES.index(dofs[ax])
-                    rot_dof[j, s] = k
-                    dof_joint[k], dof_slot[k] = j, s
+                    rot_dof[j, s] = DOF_NAMES.index(dofs[ax])
             for length, coef in off.items():
                 offset_w[LENGTH_NAMES.index(length), j] = torch.tensor(coef, dtype=torch.float64)
-        # DOF k moves joint j if k belongs to a strict ancestor of j; the root
-        # translation moves every joint.
-        ancestor = torch.zeros(n_joint, n_dof)
-        for j in range(n_joint):
-            a = parents[j]
-            while a >= 0:
-                ancestor[j, dof_joint == a] = 1.0
-                a = parents[a]
-        ancestor[:, 0:3] = 1.0
-        prismatic = torch.zeros(n_dof, dtype=torch.bool)
-        prismatic[0:3] = True
-        depth = [0] * n_joint
-        for j in range(n_joint):
-            depth[j] = 0 if parents[j] < 0 else depth[parents[j]] + 1
-        # FK runs in level order (root, its children, ...): see kinematics.forward_kinematics.
-        order = sorted(range(n_joint), key=lambda j: (depth[j], j))
-        pos = {j: i for i, j in enumerate(order)}
-        self.level_sizes = [depth.count(d) for d in range(max(depth) + 1)]
-        starts = [sum(self.level_sizes[:d]) for d in range(len(self.level_sizes))]
-        self.level_parents = [
-            torch.tensor([pos[parents[j]] - starts[d - 1] for j in order if depth[j] == d], dtype=torch.long)
-            for d in range(1, len(self.level_sizes))
-        ]
-        order_t = torch.tensor(order, dtype=torch.long)
-        lv_of = torch.argsort(order_t)  # public joint -> level-order index
-        # World axis of each rotational DOF (kinematics.dof_axes_cm): column a, column b
-        # and the angle that mixes them; columns are "c * J + j" (level order), then 3J + c
-        # for the world axes (the root's parent).
-        col_a, col_b, twist_dof, twist_sign, axis_joint = [], [], [], [], []
-        for k in range(3, n_dof):
-            jp, slot = int(dof_joint[k]), int(dof_slot[k])
-            jl = int(lv_of[jp])
-            ai, aj, ak = (int(x) for x in rot_axis[jp])
-            par = parents[jp]
-            if slot == 0:
-                ca = ai * n_joint + int(lv_of[par]) if par >= 0 else 3 * n_joint + ai
-                col_a.append(ca), col_b.append(ca), twist_dof.append(n_dof), twist_sign.append(0.0)
-            elif slot == 1:
-                col_a.append(aj * n_joint + jl), col_b.append(ai * n_joint + jl)
-                twist_dof.append(int(rot_dof[jp, 2]))
-                twist_sign.append(1.0 if (aj - ai) % 3 == 1 else -1.0)
-            else:
-                col_a.append(ak * n_joint + jl), col_b.append(ak * n_joint + jl)
-                twist_dof.append(n_dof), twist_sign.append(0.0)
-            axis_joint.append(jl)
-        # Non-zero (joint, rotational DOF) pairs of the Jacobian and the rows they fill.
-        pj, pd = (ancestor[:, 3:] > 0).nonzero(as_tuple=True)  # public joint, DOF - 3
-        pair_cols = torch.cat([(3 * pj + c) * n_dof + pd + 3 for c in range(3)])
-        trans_cols = (torch.arange(3 * n_joint) * n_dof + torch.arange(3).repeat(n_joint))
+        # flattened once; FK, the Jacobian and the runtime compiler all read these tables
+        tree = K.flatten_tree(parents, rot_dof, rot_axis, offset_w, n_dof)
+        self.level_sizes = tree.level_sizes
+        self.level_parents = tree.level_parents
         lim = torch.tensor([_LIMITS_DEG[n] for n in DOF_NAMES], dtype=torch.float64)
         lim[3:] = torch.deg2rad(lim[3:])
-        self.register_buffer("parents", torch.tensor(parents, dtype=torch.long), persistent=False)
-        self.register_buffer("rot_dof", rot_dof[order_t], persistent=False)
-        self.register_buffer("rot_axis", rot_axis[order_t], persistent=False)
-        self.register_buffer("to_public", torch.argsort(order_t), persistent=False)
-        self.register_buffer("dof_joint", dof_joint, persistent=False)
-        self.register_buffer("dof_joint_lv", torch.argsort(order_t)[dof_joint], persistent=False)
-        self.register_buffer("dof_slot", dof_slot, persistent=False)
-        self.register_buffer("ancestor", ancestor, persistent=False)
-        self.register_buffer("prismatic", prismatic, persistent=False)
-        self.register_buffer("offset_w", offset_w.reshape(n_bone, n_joint * 3), persistent=False)
-        self.register_buffer("offset_w_lv", offset_w[:, order_t].reshape(n_bone, n_joint * 3), persistent=False)
-        self.register_buffer("limits", lim, persistent=False)
-        self.register_buffer("axis_col_a", torch.tensor(col_a), persistent=False)
-        self.register_buffer("axis_col_b", torch.tensor(col_b), persistent=False)
-        self.register_buffer("axis_twist_dof", torch.tensor(twist_dof), persistent=False)
-        self.register_buffer("axis_twist_sign", torch.tensor(twist_sign), persistent=False)
-        self.register_buffer("axis_joint", torch.tensor(axis_joint), persistent=False)
-        self.register_buffer("pair_joint", lv_of[pj].clone(), persistent=False)
-        self.register_buffer("pair_dof", pd.clone(), persistent=False)
-        self.register_buffer("pair_cols", pair_cols, persistent=False)
-        self.register_buffer("trans_cols", trans_cols, persistent=False)
+        for name in _TREE_BUFFERS:
+            self.register_buffer(name, getattr(tree, name), persistent=False)
+            if name == "offset_w_lv":
+                self.register_buffer("limits", lim, persistent=False)
 
     # ----------------------------------------------------------------- constructors
     @classmethod
@@ -345,6 +283,26 @@ class Skeleton(nn.Module):
             raise ValueError(f"bones must have shape ({nb},) or (B, {nb}) with B={q.shape[0]}, got {list(bones.shape)}")
 
     @torch.jit.export
+    def flat_tree(self) -> K.KinematicTree:
+        """The skeleton's flattened tree (`ops.kinematics.KinematicTree`): the tables its
+        FK and Jacobian run on, on the skeleton's device, for compilers of other FK
+        layouts (e.g. `ops.kinematics.affine_chain`)."""
+        if not torch.jit.is_scripting():
+            return self._flat_tree_eager()
+        return K.KinematicTree(
+            self.parents, self.rot_dof, self.rot_axis, self.to_public, self.dof_joint, self.dof_joint_lv,
+            self.dof_slot, self.ancestor, self.prismatic, self.offset_w, self.offset_w_lv, self.axis_col_a,
+            self.axis_col_b, self.axis_twist_dof, self.axis_twist_sign, self.axis_joint, self.pair_joint,
+            self.pair_dof, self.pair_cols, self.trans_cols, self.level_parents, self.level_sizes)
+
+    @torch.jit.unused
+    def _flat_tree_eager(self) -> K.KinematicTree:
+        # every FK call builds one: straight from the buffer dict, a tenth of the cost of
+        # 20 nn.Module attribute look-ups (about 20 us, 4 % of a one-pose `joints`)
+        b = self._buffers
+        return K.KinematicTree(*[b[n] for n in _TREE_BUFFERS], self.level_parents, self.level_sizes)
+
+    @torch.jit.export
     def offsets(self, bones: Tensor) -> Tensor:
         """Each joint's origin in its parent's frame.
 
@@ -354,35 +312,28 @@ class Skeleton(nn.Module):
         Returns:
             (B or 1, J, 3) in the dtype of `bones`.
         """
-        b = bones.reshape(-1, bones.shape[-1])
-        return (b @ self.offset_w.to(b.dtype)).reshape(b.shape[0], len(self.joint_names), 3)
+        return K.joint_offsets(self.offset_w, bones, bones.dtype)
 
     def _offsets_lv(self, q: Tensor, bones: Tensor) -> Tensor:
         """(B or 1, J, 3) joint offsets in level order, in q's dtype."""
         self._check(q, bones)
-        b = bones.to(q.dtype).reshape(-1, bones.shape[-1])
-        return (b @ self.offset_w_lv.to(q.dtype)).reshape(b.shape[0], len(self.joint_names), 3)
+        return K.joint_offsets(self.offset_w_lv, bones, q.dtype)
 
-    def _axis_tables(self, dtype: torch.dtype) -> List[Tensor]:
-        return [self.axis_col_a, self.axis_col_b, self.axis_twist_dof, self.axis_twist_sign.to(dtype)]
-
-    def _fk(self, q: Tensor, bones: Tensor, need_rotations: bool, axis_tables: Optional[List[Tensor]]
+    def _fk(self, q: Tensor, bones: Tensor, need_rotations: bool, need_axes: bool
             ) -> Tuple[Tensor, Tensor, Tensor]:
         """`kinematics.forward_kinematics` in level order; in eager mode without autograd
         through the compiled chunk loop split over the threads."""
         off = self._offsets_lv(q, bones)
+        tree = self.flat_tree()
         if torch.jit.is_scripting() or (torch.is_grad_enabled() and (q.requires_grad or off.requires_grad)):
-            return K.forward_kinematics(q, off, self.rot_dof, self.rot_axis, self.level_parents, self.level_sizes,
-                                        need_rotations, axis_tables)
-        return self._fk_threads(q, off, need_rotations, axis_tables)
+            return K.forward_kinematics(tree, q, off, need_rotations, need_axes)
+        return self._fk_threads(tree, q, off, need_rotations, need_axes)
 
     @torch.jit.unused
-    def _fk_threads(self, q: Tensor, off: Tensor, need_rotations: bool, axis_tables: Optional[List[Tensor]]
+    def _fk_threads(self, tree: K.KinematicTree, q: Tensor, off: Tensor, need_rotations: bool, need_axes: bool
                     ) -> Tuple[Tensor, Tensor, Tensor]:
-        R, p, a = K.fk_outputs(q, len(self.joint_names), need_rotations, axis_tables)
-        _run_split(_scripted("forward_kinematics_chunks"), q.shape[0],
-                   (q, off, self.rot_dof, self.rot_axis, self.level_parents, self.level_sizes, R, p, a,
-                    [] if axis_tables is None else axis_tables))
+        R, p, a = K.fk_outputs(tree, q, need_rotations, need_axes)
+        _run_split(_scripted("forward_kinematics_chunks"), q.shape[0], (tree, q, off, R, p, a))
         return R, p, a
 
     @torch.jit.export
@@ -396,13 +347,13 @@ class Skeleton(nn.Module):
         Returns:
             R: (B, J, 3, 3) world rotations. p: (B, J, 3) world positions, metres.
         """
-        R, p, _ = self._fk(q, bones, True, None)
+        R, p, _ = self._fk(q, bones, True, False)
         return R.index_select(1, self.to_public), p.index_select(1, self.to_public)
 
     @torch.jit.export
     def joints(self, q: Tensor, bones: Tensor) -> Tensor:
         """Joint positions `J(q)`: (B, J, 3) metres, for q (B, 38)."""
-        _, p, _ = self._fk(q, bones, False, None)
+        _, p, _ = self._fk(q, bones, False, False)
         return p.index_select(1, self.to_public)
 
     @torch.jit.export
@@ -417,7 +368,7 @@ class Skeleton(nn.Module):
             a: (B, 38, 3) world axis of each DOF (world x, y, z for the root
             translation). o: (B, 38, 3) world origin of each DOF.
         """
-        R_lv, p_lv, a = self._fk(q, bones, True, self._axis_tables(q.dtype))
+        R_lv, p_lv, a = self._fk(q, bones, True, True)
         eye = torch.eye(3, dtype=q.dtype, device=q.device).expand(q.shape[0], 3, 3)
         return (R_lv.index_select(1, self.to_public), p_lv.index_select(1, self.to_public),
                 torch.cat([eye, a], 1), p_lv[:, self.dof_joint_lv])
@@ -436,25 +387,22 @@ class Skeleton(nn.Module):
         Returns:
             joints: (B, J, 3). jacobian: (B, 3J, 38); row `3j + c` is coordinate c of joint j.
         """
-        tables = self._axis_tables(q.dtype) + [self.axis_joint]
-        pairs = [self.pair_joint, self.pair_dof, self.pair_cols, self.trans_cols]
         off = self._offsets_lv(q, bones)
+        tree = self.flat_tree()
         if torch.jit.is_scripting():
-            p, jac = K.joints_and_jacobian(q, off, self.rot_dof, self.rot_axis, self.level_parents,
-                                           self.level_sizes, tables, pairs, out)
+            p, jac = K.joints_and_jacobian(tree, q, off, out)
         else:
-            p, jac = self._joints_and_jacobian_threads(q, off, tables, pairs, out)
+            p, jac = self._joints_and_jacobian_threads(tree, q, off, out)
         return p.index_select(1, self.to_public), jac
 
     @torch.jit.unused
-    def _joints_and_jacobian_threads(self, q: Tensor, off: Tensor, tables: List[Tensor], pairs: List[Tensor],
-                                     out: Optional[Tensor]) -> Tuple[Tensor, Tensor]:
+    def _joints_and_jacobian_threads(self, tree: K.KinematicTree, q: Tensor, off: Tensor, out: Optional[Tensor]
+                                     ) -> Tuple[Tensor, Tensor]:
         """Eager `kinematics.joints_and_jacobian` through its compiled chunk loop, split
         over the threads (`_run_split`)."""
         B, n, J = q.shape[0], q.shape[1], len(self.joint_names)
-        source, p, jac = K.jacobian_outputs(q, J, pairs, out)
-        _run_split(_scripted("jacobian_chunks"), B, (q, off, self.rot_dof, self.rot_axis, self.level_parents,
-                                                     self.level_sizes, tables, pairs, source, p, jac))
+        source, p, jac = K.jacobian_outputs(tree, q, out)
+        _run_split(_scripted("jacobian_chunks"), B, (tree, q, off, source, p, jac))
         return p, jac.view(B, 3 * J, n)
 
     @torch.jit.export
