@@ -12,7 +12,7 @@ from hydra import compose, initialize_config_dir
 
 from cascade_torch.config.constraints import ConfigError
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CONF = str(ROOT / "conf")
 KEYS = {"mean_joint_error_cm", "per_joint_rmse_cm", "frac_under_4cm", "frac_under_6cm", "bone_length_error_cm",
         "n_frames"}

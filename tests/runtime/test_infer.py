@@ -133,7 +133,7 @@ def test_tracking_evaluation_runs_one_sequence_per_view(setup, tmp_path, capsys)
     from cascade_torch.data.dataset import DepthDataset
 
     _, ts, _, _ = setup
-    conf = str(Path(__file__).resolve().parents[1] / "conf")
+    conf = str(Path(__file__).resolve().parents[2] / "conf")
     with initialize_config_dir(config_dir=conf, version_base="1.3"):
         cfg = compose("build", overrides=["+data=procedural", "data.source.n_clips=2", "data.source.frames_per_clip=30",
                                           "camera=kinect_v2", "data.max_frames=16", "data.batch_size=8",

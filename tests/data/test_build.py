@@ -21,7 +21,7 @@ from cascade_torch.data.procedural import body_bounds
 from cascade_torch.data.sources import shared_data_dir
 from cascade_torch.skeleton.definition import Skeleton
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 CONF = str(REPO / "conf")
 SHARED = shared_data_dir()
 needs_shared = pytest.mark.skipif(not SHARED.is_dir(), reason=f"shared mocap folder {SHARED} is absent "

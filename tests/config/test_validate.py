@@ -13,7 +13,7 @@ from cascade_torch.config.constraints import ConfigError
 from cascade_torch.skeleton.definition import skeleton_signature
 from cascade_torch.mocap import default_data_dir
 
-CONF = str(Path(__file__).resolve().parents[1] / "conf")
+CONF = str(Path(__file__).resolve().parents[2] / "conf")
 
 
 def _train_cfg(tmp_path, *overrides):

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 _SPEC = importlib.util.spec_from_file_location(
-    "plot_sweep", Path(__file__).resolve().parents[1] / "tools" / "plot_sweep.py")
+    "plot_sweep", Path(__file__).resolve().parents[2] / "tools" / "plot_sweep.py")
 plot_sweep = importlib.util.module_from_spec(_SPEC)
 _SPEC.loader.exec_module(plot_sweep)
 
