@@ -32,7 +32,7 @@ def test_convert_folder_with_a_bad_clip(tmp_path: Path) -> None:
     text = (DATA / "cmu_bvh" / "131_01.bvh").read_text()
     (src / "bad.bvh").write_text(text[: len(text) // 2])  # truncated
     out = tmp_path / "out"
-    r = _run(f"input={src}", f"output={out}", "jobs=1")
+    r = _run(f"input={src}", f"output={out}", "jobs=1", "on_error=skip")
     assert r.returncode == 1, r.stderr
     assert "bad.bvh" in r.stderr
     summary = json.loads(r.stdout.strip().splitlines()[-1])
@@ -47,7 +47,7 @@ def test_convert_folder_with_a_bad_clip(tmp_path: Path) -> None:
 
 def test_missing_input_and_usage(tmp_path: Path) -> None:
     r = _run(f"input={tmp_path / 'nope'}", f"output={tmp_path / 'o'}")
-    assert r.returncode == 1 and "no such motion file or folder" in r.stderr
+    assert r.returncode == 2 and "no such motion file or folder" in r.stderr
     r = _run("output=x")
     assert r.returncode == 2 and "usage" in r.stderr
 

@@ -19,9 +19,12 @@ smaller than `min_pixels` are reported as "no person".
 """
 
 import os
+import sys
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import List, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -38,6 +41,11 @@ _PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 # millimetres; in between nothing can be told (no body stands 15-100 mm or m away).
 _METRES_MAX = 15.0
 _MM_MIN = 100.0
+# A median below this many millimetres (0.5 m) is nearer than any depth camera measures: the
+# integers or floats are centimetres (a person at 2.5 m is 250), not millimetres.
+_CM_SUSPECT_MM = 500.0
+# Metres beyond which a value is damage, not depth (no depth camera reaches this far).
+_ABSURD_M = 1000.0
 
 
 
@@ -117,6 +125,50 @@ def list_inputs(spec: Union[PathLike, Sequence[PathLike]]) -> List[Path]:
 
 
 # --------------------------------------------------------------------------- reading
+def _check_png_chunks(path: Path, data: bytes) -> None:
+    """Walk the PNG chunks and compare each CRC-32, so that damage gets a message of ours
+    (libpng would print its own `libpng error` line straight to the terminal)."""
+    import struct
+    import zlib
+
+    pos = len(_PNG_SIGNATURE)
+    while pos + 12 <= len(data):
+        (n,) = struct.unpack(">I", data[pos:pos + 4])
+        kind = data[pos + 4:pos + 8]
+        end = pos + 12 + n
+        if end > len(data):
+            raise DepthFileError(f"{path}: truncated or damaged PNG (chunk {kind!r} at byte {pos} runs past the end)")
+        (crc,) = struct.unpack(">I", data[end - 4:end])
+        if zlib.crc32(data[pos + 4:end - 4]) & 0xFFFFFFFF != crc:
+            raise DepthFileError(f"{path}: damaged PNG (CRC mismatch in chunk {kind!r} at byte {pos})")
+        if kind == b"IEND":
+            return
+        pos = end
+    raise DepthFileError(f"{path}: truncated or damaged PNG (no IEND chunk)")
+
+
+def _quiet_stderr(fn: Callable[[], Any]) -> Tuple[Any, str]:
+    """Run `fn` with the process's stderr (fd 2) captured; returns its result and what C code printed.
+
+    OpenCV's PNG decoder lets libpng write warnings and errors to fd 2 directly; they
+    belong in our one-line message, not on the user's terminal.
+    """
+    import tempfile
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as cap:
+        os.dup2(cap.fileno(), 2)
+        try:
+            out = fn()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        cap.seek(0)
+        said = " ".join(cap.read().decode("utf-8", "replace").split())
+    return out, said[:200]
+
+
 def _read_png(path: Path) -> np.ndarray:
     import cv2
 
@@ -125,9 +177,11 @@ def _read_png(path: Path) -> np.ndarray:
         raise DepthFileError(f"{path}: not a PNG file (bad signature)")
     if not data.rstrip(b"\x00").endswith(_PNG_IEND):
         raise DepthFileError(f"{path}: truncated or damaged PNG ({len(data)} bytes, no IEND chunk at the end)")
-    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    _check_png_chunks(path, data)
+    img, said = _quiet_stderr(lambda: cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED))
     if img is None:
-        raise DepthFileError(f"{path}: OpenCV cannot decode this PNG (damaged data)")
+        why = f": {said}" if said else ""
+        raise DepthFileError(f"{path}: OpenCV cannot decode this PNG (damaged data{why})")
     if img.ndim != 2:
         raise DepthFileError(f"{path}: PNG has {img.shape[2]} channels; expected a single-channel 16-bit depth "
                              f"image in millimetres")
@@ -150,8 +204,9 @@ def _read_array(path: Path) -> np.ndarray:
             raise DepthFileError(f"{path}: .npz holds {keys}; expected an array named 'depth' or a single array")
     except DepthFileError:
         raise
-    except (ValueError, OSError, EOFError) as e:
-        raise DepthFileError(f"{path}: cannot read the array ({e})") from None
+    except (ValueError, OSError, EOFError, KeyError, NotImplementedError, zipfile.BadZipFile, zlib.error) as e:
+        # numpy raises whatever its zip / pickle-free reader met: all mean a damaged file
+        raise DepthFileError(f"{path}: cannot read the array, damaged or truncated ({type(e).__name__}: {e})") from None
 
 
 def _to_metres(a: np.ndarray, path: Path, units: str, notes: List[str]) -> np.ndarray:
@@ -163,11 +218,18 @@ def _to_metres(a: np.ndarray, path: Path, units: str, notes: List[str]) -> np.nd
         raise DepthFileError(f"{path}: 8-bit depth ({a.dtype}) cannot hold millimetres; expected uint16")
     x = a.astype(np.float64)
     # BACKGROUND itself (arrays saved from this package's own images) means no reading in any unit
-    valid = np.isfinite(x) & (x > 0) & (x != BACKGROUND)
+    finite = np.isfinite(x)
+    valid = finite & (x > 0) & (x != BACKGROUND)
+    n_bad = int(x.size - np.count_nonzero(finite))
+    if n_bad:
+        # NaN/inf is how some drivers mark "no return"; it is treated like 0, but said, since
+        # many of them on the body change the result
+        notes.append(f"{path.name}: {n_bad} NaN/inf pixels ({100.0 * n_bad / max(x.size, 1):.2g} %) treated as "
+                     f"no measurement")
     med = float(np.median(x[valid])) if valid.any() else None
     is_int = np.issubdtype(a.dtype, np.integer)
-    if units not in ("auto", "mm", "m"):
-        raise DepthFileError(f"units must be auto, mm or m, got {units!r}")
+    if units not in ("auto", "mm", "cm", "m"):
+        raise DepthFileError(f"units must be auto, mm, cm or m, got {units!r}")
     if units == "auto":
         if is_int:
             unit = "mm"
@@ -192,8 +254,19 @@ def _to_metres(a: np.ndarray, path: Path, units: str, notes: List[str]) -> np.nd
         if unit == "m" and med >= _MM_MIN:
             raise DepthFileError(f"{path}: depth looks like millimetres (median valid value {med:.3g}) where "
                                  f"metres are expected; pass units=mm (or units=auto)")
+        if units == "auto" and unit == "mm" and med < _CM_SUSPECT_MM:
+            raise DepthFileError(f"{path}: as millimetres the median valid depth would be {med / 1000:.3g} m, nearer "
+                                 f"than depth cameras measure; the values (median {med:.3g}) look like centimetres: "
+                                 f"pass units=cm (or store millimetres)")
     if unit == "mm":
         x = x * 0.001
+    elif unit == "cm":
+        x = x * 0.01
+    # a reading beyond any depth camera's range (damaged data, 1e300) is no reading: never inf in float32
+    absurd = valid & (x >= _ABSURD_M)
+    if absurd.any():
+        notes.append(f"{path.name}: {int(absurd.sum())} pixels farther than {_ABSURD_M:g} m treated as no measurement")
+        valid = valid & ~absurd
     out = np.where(valid, x, BACKGROUND).astype(np.float32)
     return out
 
@@ -206,7 +279,9 @@ def read_depth(path: PathLike, units: str = "auto", expected_shape: Optional[Tup
         path: `.png` (16-bit, millimetres), `.npy` or `.npz` (`depth` array or the only
             one), shape (H, W) or (T, H, W).
         units: "auto" (integers are millimetres; floats are metres if their median
-            valid value is <= 15, millimetres if >= 100, an error in between), "mm" or "m".
+            valid value is <= 15, millimetres if >= 100, an error in between; values that
+            as millimetres would put the median nearer than 0.5 m are refused as
+            centimetres), "mm", "cm" or "m".
         expected_shape: (H, W) of the model's camera; checked if given.
 
     Returns:
@@ -225,8 +300,7 @@ def read_depth(path: PathLike, units: str = "auto", expected_shape: Optional[Tup
     if suffix == ".png":
         if units == "m":
             raise DepthFileError(f"{p}: a 16-bit PNG holds integer millimetres; units=m does not apply")
-        a = _read_png(p)
-        units = "mm"
+        a = _read_png(p)  # uint16: units=auto reads it as millimetres
     elif suffix in (".npy", ".npz"):
         a = _read_array(p)
     else:
@@ -235,6 +309,9 @@ def read_depth(path: PathLike, units: str = "auto", expected_shape: Optional[Tup
         a = a[None]
     if a.ndim != 3:
         raise DepthFileError(f"{p}: depth array has shape {a.shape}; expected (H, W) or (T, H, W)")
+    if 0 in a.shape:
+        raise DepthFileError(f"{p}: depth array of shape {a.shape} holds no frames; expected (T, H, W) with T, H, "
+                             f"W >= 1")
     depth = _to_metres(a, p, units, notes)
     if expected_shape is not None:
         check_shape(depth.shape[1:], expected_shape, p)

@@ -58,3 +58,32 @@ def as_bool(v: str) -> bool:
 
 def optional_str(v: str) -> Optional[str]:
     return None if v.strip().lower() in ("", "null", "none") else v
+
+
+def expected_errors() -> Tuple[type, ...]:
+    """The exception types that mean "bad input", not "bug": every command line turns them
+    into one line on stderr and exit status 2 (anything else keeps its traceback).
+
+    Imported here, lazily, so that `args` stays importable without the heavy modules.
+    """
+    from ..camera.depth_io import DepthFileError
+    from ..camera.pinhole import CameraConfigError
+    from ..config.validate import ConfigError
+    from ..data.build import BuildClipError, BuildConfigError
+    from ..data.dataset import DatasetError
+    from ..io.checkpoint import CheckpointError
+    from ..io.integrity import IntegrityError
+    from ..mocap.errors import MocapParseError
+    from ..runtime.export import ExportError
+    from ..runtime.infer import InferError
+
+    return (CliError, ConfigError, CheckpointError, IntegrityError, ExportError, InferError, DepthFileError,
+            DatasetError, MocapParseError, BuildConfigError, BuildClipError, CameraConfigError, OSError)
+
+
+def error_line(exc: BaseException) -> str:
+    """One line for stderr: `error: <message>` with any line breaks of the message folded."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    if isinstance(exc, OSError) and not isinstance(exc, FileNotFoundError) and exc.filename:
+        text = f"{exc.filename}: {exc.strerror or text}"
+    return f"error: {text}"

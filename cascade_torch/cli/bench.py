@@ -10,9 +10,9 @@ from typing import Any, Dict, Optional, Sequence
 import torch
 
 from ..runtime.bench import DEFAULT_CAMERA, load_model_file, measure, profile_stages, profile_table
-from ..runtime.export import ExportError, build_module, export_aoti, sample_frames, script_module
+from ..runtime.export import build_module, export_aoti, sample_frames, script_module
 from ..testing.synthetic import synthetic_model
-from .args import CliError, as_bool, optional_str, parse_overrides
+from .args import CliError, as_bool, error_line, expected_errors, optional_str, parse_overrides
 
 SPEC = {
     "model": (optional_str, None),
@@ -39,8 +39,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         except RuntimeError:
             pass
         res = run(args)
-    except (CliError, ExportError) as e:
-        print(f"error: {e}", file=sys.stderr)
+    except expected_errors() as e:  # bad file, truncated, empty, damaged: one line, no traceback
+        print(error_line(e), file=sys.stderr)
         return 2
     keys = ("fps_single_frame_1thread", "fps_batched", "batch_size", "ms_per_frame_p50", "ms_per_frame_p99",
             "threads")

@@ -16,6 +16,7 @@ def main() -> None:
     import hydra
 
     from ..config.validate import ConfigError
+    from .args import error_line, expected_errors
     from ..evaluation.metrics import summary_text
 
     @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="evaluate")
@@ -25,6 +26,10 @@ def main() -> None:
         except ConfigError as e:
             log.error("bad config: %s", e)
             print(f"error: bad config value: {e}", file=sys.stderr)
+            sys.exit(2)
+        except expected_errors() as e:  # a damaged or unreadable file met after the config checks
+            log.error("%s", e)
+            print(error_line(e), file=sys.stderr)
             sys.exit(2)
         sys.stderr.flush()
         print(summary_text(result, f"{result['split']} split ({result['protocol']} protocol)"))

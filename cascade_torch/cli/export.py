@@ -4,8 +4,8 @@ import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
-from ..runtime.export import ExportError, export
-from .args import CliError, as_bool, parse_overrides
+from ..runtime.export import export
+from .args import as_bool, error_line, expected_errors, parse_overrides
 
 SPEC = {
     "checkpoint": (Path, ...),
@@ -25,7 +25,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         args = parse_overrides(argv, SPEC, "cascade_torch.export")
         export(args["checkpoint"], args["out"], fmt=args["format"], check=args["check"], tol=args["tol"],
                freeze=args["freeze"], small_batch=args["small_batch"], fuse=args["fuse"])
-    except (CliError, ExportError) as e:
-        print(f"error: {e}", file=sys.stderr)
+    except expected_errors() as e:  # bad file, truncated, empty, damaged: one line, no traceback
+        print(error_line(e), file=sys.stderr)
         return 2
     return 0

@@ -7,11 +7,10 @@ from typing import Optional, Sequence
 
 import torch
 
-from ..camera.depth_io import DepthFileError, list_inputs
+from ..camera.depth_io import list_inputs
 from ..evaluation.tracking import evaluate_tracking
-from ..runtime.export import ExportError
-from ..runtime.infer import Estimator, InferError, run_inference
-from .args import CliError, as_bool, optional_str, parse_overrides
+from ..runtime.infer import Estimator, run_inference
+from .args import CliError, as_bool, error_line, expected_errors, optional_str, parse_overrides
 
 SPEC = {
     "model": (Path, ...),
@@ -62,8 +61,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                                 reinit_every=a["reinit_every"], progress=a["progress"])
             for n in res["notes"]:
                 print(f"note: {n}", file=sys.stderr)
-    except (CliError, ExportError, InferError, DepthFileError) as e:
-        print(f"error: {e}", file=sys.stderr)
+    except expected_errors() as e:  # bad file, truncated, empty, damaged: one line, no traceback
+        print(error_line(e), file=sys.stderr)
         return 2
     print(json.dumps(res))
     return 0

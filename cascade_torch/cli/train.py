@@ -33,6 +33,7 @@ def main() -> None:
     import hydra
 
     from ..config.validate import ConfigError
+    from .args import error_line, expected_errors
 
     @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="train")
     def _run(cfg: DictConfig) -> Optional[float]:
@@ -41,6 +42,10 @@ def main() -> None:
         except ConfigError as e:
             log.error("bad config: %s", e)
             print(f"error: bad config value: {e}", file=sys.stderr)
+            sys.exit(2)
+        except expected_errors() as e:  # a damaged or unreadable file met after the config checks
+            log.error("%s", e)
+            print(error_line(e), file=sys.stderr)
             sys.exit(2)
         if result.get("status") == "finished":
             print(_summary(result), flush=True)

@@ -61,9 +61,13 @@ from .dataset import DatasetWriter, encode_frames
 from .procedural import body_bounds
 from .sources import Clip, ClipSource, make_source
 
-__all__ = ["BuildConfigError", "build", "heights_above_floor", "place", "select_frames", "main"]
+__all__ = ["BuildClipError", "BuildConfigError", "build", "heights_above_floor", "place", "select_frames", "main"]
 
 from ..config import CONF_DIR as _CONF_DIR
+
+
+class BuildClipError(ValueError):
+    """A clip of the source cannot be read or gives non-finite poses, and `data.on_error` is stop."""
 
 
 class BuildConfigError(ValueError):
@@ -264,6 +268,11 @@ def _settings(cfg: DictConfig) -> Dict[str, Any]:
     if not isinstance(pf, int) or isinstance(pf, bool) or not 0 <= pf <= 16:
         raise BuildConfigError(f"data.prefetch: expected an integer in [0, 16] (clips read ahead), got {pf!r}")
     s["prefetch"] = pf
+    oe = d.get("on_error", "stop")
+    if oe not in ("stop", "skip"):
+        raise BuildConfigError(f"data.on_error: expected stop or skip (what to do with a clip that cannot be read), "
+                               f"got {oe!r}")
+    s["on_error"] = oe
     return s
 
 
@@ -521,7 +530,10 @@ def _build(cfg: DictConfig, s: Dict[str, Any], t0: float) -> Dict[str, Any]:
                         try:
                             with timer("load"):
                                 clip, keep, h = fut.result()
-                        except ValueError as exc:  # a file that cannot be read or retargeted: report, go on
+                        except ValueError as exc:  # a file that cannot be read or retargeted
+                            if s["on_error"] == "stop":
+                                raise BuildClipError(f"clip {source.ids[k]} cannot be used: {exc} (stopped; "
+                                                     f"+data.on_error=skip leaves such clips out)") from exc
                             print(f"warning: skipping clip {source.ids[k]}: {exc}", file=sys.stderr)
                             stats["clips_skipped"].append(source.ids[k])
                             continue
@@ -591,7 +603,12 @@ def _hydra_main() -> None:
 
     @hydra.main(config_path=_CONF_DIR, config_name="build", version_base="1.3")
     def run(cfg: DictConfig) -> None:
-        summary = build(cfg)
+        try:
+            summary = build(cfg)
+        except (BuildConfigError, BuildClipError, FileNotFoundError) as exc:
+            # an expected failure: one line, exit 2 (a traceback only for a real bug)
+            print(f"error: {exc}", file=sys.stderr)
+            sys.exit(2)
         sys.stderr.flush()
         print(json.dumps(summary), flush=True)
 

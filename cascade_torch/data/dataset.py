@@ -43,7 +43,8 @@ import torch
 from torch import Tensor
 
 from .. import BACKGROUND
-from ..io.atomic import PathLike
+from ..io.atomic import PathLike, clean_stale, file_sha256
+from ..io.integrity import sampled_sha256
 
 __all__ = [
     "DatasetError",
@@ -241,6 +242,56 @@ def _is_dataset(path: Path) -> bool:
     return (path / MANIFEST).is_file()
 
 
+VERIFY_LEVELS = ("none", "quick", "full")
+"""How much of a dataset is checked on open: nothing; sizes and a sampled hash of every
+data file (about 1 MiB read per file); the SHA-256 of every byte."""
+
+
+def file_checksums(folder: Path) -> Dict[str, Dict[str, Any]]:
+    """Size, SHA-256 and sampled SHA-256 of every data file in a dataset folder (not the manifest).
+
+    The digests depend on the bytes only, so the same config and seed give the same manifest.
+    """
+    out: Dict[str, Dict[str, Any]] = {}
+    for f in sorted(folder.iterdir()):
+        if f.is_file() and f.name != MANIFEST and not f.name.endswith(".tmp"):
+            out[f.name] = {"bytes": f.stat().st_size, "sha256": file_sha256(f), "sampled_sha256": sampled_sha256(f)}
+    return out
+
+
+def verify_files(path: PathLike, manifest: Mapping[str, Any], level: str = "quick") -> None:
+    """Compare a dataset folder's data files with the checksums of its manifest.
+
+    Args:
+        path: the dataset folder.
+        manifest: its parsed manifest; one written before checksums existed (no
+            "files" entry) is accepted unchecked.
+        level: one of `VERIFY_LEVELS`.
+
+    Raises:
+        DatasetError: a file is missing, has another size (truncated), or its content
+            does not match (damaged), naming the file; or `level` is unknown.
+    """
+    if level not in VERIFY_LEVELS:
+        raise DatasetError(f"verify must be one of {list(VERIFY_LEVELS)}, got {level!r}")
+    files = manifest.get("files")
+    if level == "none" or not isinstance(files, Mapping):
+        return
+    p = Path(path)
+    for name, want in sorted(files.items()):
+        f = p / name
+        if not f.is_file():
+            raise DatasetError(f"{p} is damaged: {name} is missing (listed in its {MANIFEST})")
+        size = f.stat().st_size
+        if size != want.get("bytes"):
+            raise DatasetError(f"{p} is damaged: {name} has {size} bytes, its {MANIFEST} says {want.get('bytes')} "
+                               f"(truncated or overwritten)")
+        key, digest = ("sha256", file_sha256) if level == "full" else ("sampled_sha256", sampled_sha256)
+        if want.get(key) is not None and digest(f) != want[key]:
+            raise DatasetError(f"{p} is damaged: checksum mismatch of {name} ({key} differs from its {MANIFEST}"
+                               f"{'' if level == 'full' else '; quick check of sampled blocks'})")
+
+
 class DatasetWriter:
     """Streams batches of rendered frames into a partial folder and publishes it atomically.
 
@@ -264,6 +315,7 @@ class DatasetWriter:
         self.camera = {k: float(camera[k]) for k in ("width", "height", "fx", "fy", "cx", "cy", "near", "far")}
         self.height, self.width = int(self.camera["height"]), int(self.camera["width"])
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        clean_stale(self.path.parent, self.path.name)  # partial folders of builds that were killed
         self.tmp = self.path.parent / f"{self.path.name}{PARTIAL}-{os.getpid()}"
         if self.tmp.exists():
             shutil.rmtree(self.tmp)
@@ -390,6 +442,7 @@ class DatasetWriter:
             "height": self.height, "width": self.width, "camera": cam,
             "fractions": [float(x) for x in fractions], "split_seed": int(seed), "splits": splits,
             "bytes": data_bytes, "bytes_per_frame": data_bytes / max(N, 1),
+            "files": file_checksums(t),
         }
         if manifest_extra:
             manifest.update(manifest_extra)
@@ -422,6 +475,8 @@ class DepthDataset(torch.utils.data.Dataset):
         protocol: "clip" (whole clips held out: measures generalisation) or
             "random_frame" (the paper's split of shuffled frames: neighbouring
             frames of a clip land on both sides, so it measures memory).
+        verify: checksums compared on open, one of `VERIFY_LEVELS` (default "quick":
+            sizes and sampled blocks; "full": every byte).
 
     Attributes:
         camera: the `Camera` the frames were rendered with.
@@ -432,11 +487,12 @@ class DepthDataset(torch.utils.data.Dataset):
     Raises:
         FileNotFoundError: `path` does not exist.
         DatasetError: not a finished dataset of this format (no manifest, a
-            partial build, another version, missing or truncated files).
+            partial build, another version, missing or truncated files, a file whose
+            content does not match the checksum in the manifest).
         ValueError: unknown split or protocol.
     """
 
-    def __init__(self, path: PathLike, split: str = "train", protocol: str = "clip") -> None:
+    def __init__(self, path: PathLike, split: str = "train", protocol: str = "clip", verify: str = "quick") -> None:
         p = Path(path)
         if not p.exists():
             raise FileNotFoundError(f"dataset folder does not exist: {p}")
@@ -455,9 +511,11 @@ class DepthDataset(torch.utils.data.Dataset):
             m = json.loads((p / MANIFEST).read_text(encoding="utf-8"))
         except (OSError, json.JSONDecodeError) as exc:
             raise DatasetError(f"{p / MANIFEST} cannot be read: {exc}") from exc
-        if m.get("format") != FORMAT or m.get("version") != VERSION:
+        if not isinstance(m, dict) or m.get("format") != FORMAT or m.get("version") != VERSION:
+            m = m if isinstance(m, dict) else {}
             raise DatasetError(f"{p}: format {m.get('format')!r} version {m.get('version')!r}, "
                                f"expected {FORMAT!r} version {VERSION}")
+        verify_files(p, m, verify)
         self.path, self.split, self.protocol, self.manifest = p, split, protocol, m
         N = int(m["n_frames"])
         self.height, self.width = int(m["height"]), int(m["width"])

@@ -130,6 +130,7 @@ class MocapFolderSource(ClipSource):
         q = torch.as_tensor(np.asarray(res.q), dtype=torch.float32)
         bones = getattr(res, "bones", None)
         bones = None if bones is None else torch.as_tensor(np.asarray(bones), dtype=torch.float32).reshape(-1)
+        _require_finite(path, q, bones)
         return Clip(id=self._ids[k], q=q, fps=self.fps, bones=bones, floor_y=None,
                     meta={"source": str(path)})
 
@@ -142,9 +143,24 @@ class MocapFolderSource(ClipSource):
             raise ValueError(f"{path}: not a converted clip with q, fps and bones ({exc})") from exc
         if abs(fps - self.fps) > 1e-6:
             raise ValueError(f"{path}: converted at {fps} fps, expected {self.fps}; convert again with fps={self.fps}")
-        return Clip(id=self._ids[k], q=torch.as_tensor(q, dtype=torch.float32), fps=self.fps,
-                    bones=torch.as_tensor(bones, dtype=torch.float32).reshape(-1), floor_y=None,
-                    meta={"source": str(path)})
+        qt, bt = torch.as_tensor(q, dtype=torch.float32), torch.as_tensor(bones, dtype=torch.float32).reshape(-1)
+        _require_finite(path, qt, bt)
+        return Clip(id=self._ids[k], q=qt, fps=self.fps, bones=bt, floor_y=None, meta={"source": str(path)})
+
+
+def _require_finite(path: Path, q: torch.Tensor, bones: Optional[torch.Tensor]) -> None:
+    """Refuse a clip whose poses or bones hold NaN/inf (they would poison the whole dataset).
+
+    Raises:
+        ValueError: naming the file and the first bad frame.
+    """
+    if q.ndim != 2 or q.shape[1] != 38:
+        raise ValueError(f"{path}: poses have shape {tuple(q.shape)}, expected (T, 38)")
+    bad = ~torch.isfinite(q).all(dim=1)
+    if bool(bad.any()):
+        raise ValueError(f"{path}: pose of frame {int(bad.nonzero()[0])} is not finite; expected finite q")
+    if bones is not None and not bool(torch.isfinite(bones).all()):
+        raise ValueError(f"{path}: bone lengths are not finite; expected finite bones")
 
 
 def make_source(cfg: Mapping[str, Any], seed: int = 0, skeleton: Optional[torch.nn.Module] = None) -> ClipSource:

@@ -6,12 +6,70 @@ disk, and only then replaces the target with `os.replace` (atomic on POSIX), so 
 SIGKILL at any moment never leaves a truncated file under the real name.
 """
 import hashlib
+import logging
 import os
+import re
+import shutil
 from pathlib import Path
-from typing import Any, Callable, Union
+from typing import Any, Callable, List, Union
 
 PathLike = Union[str, "os.PathLike[str]"]
 TMP_SUFFIX = ".tmp"
+log = logging.getLogger("cascade_torch.io")
+# `.NAME.PID.tmp` (temporary_name) and `NAME.partial-PID` (a dataset being built)
+_TMP_RE = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.tmp(\.[^.]+)?$")
+_PARTIAL_RE = re.compile(r"^(?P<name>.+)\.partial-(?P<pid>\d+)$")
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process with this id exists on this machine (conservative: True when unsure)."""
+    if pid <= 0:
+        return False
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):  # exists, owned by someone else (or cannot tell)
+        return True
+    return True
+
+
+def clean_stale(folder: PathLike, name: Union[str, None] = None) -> List[Path]:
+    """Delete the temporary files and partial dataset folders of dead processes in `folder`.
+
+    A SIGKILL between the write and the rename of `atomic_write` (or during a dataset
+    build) leaves `.NAME.PID.tmp` (or `NAME.partial-PID`); the PID in the name says
+    whose it was, so only leftovers of processes that no longer run are removed, never
+    the file another live process is writing right now.
+
+    Args:
+        folder: where to look (not recursive); a missing folder is fine.
+        name: only leftovers of this target name (None: all).
+
+    Returns:
+        the removed paths.
+    """
+    removed: List[Path] = []
+    try:
+        entries = list(Path(folder).iterdir())
+    except OSError:
+        return removed
+    for e in entries:
+        m = _TMP_RE.match(e.name) or _PARTIAL_RE.match(e.name)
+        if m is None or (name is not None and m.group("name") != name) or pid_alive(int(m.group("pid"))):
+            continue
+        try:
+            if e.is_dir() and not e.is_symlink():
+                shutil.rmtree(e)
+            else:
+                e.unlink()
+        except OSError:  # removed meanwhile by another cleaner, or not ours to remove
+            continue
+        removed.append(e)
+        log.info("removed %s, left by process %s that no longer runs", e, m.group("pid"))
+    return removed
 
 
 def temporary_name(path: PathLike) -> Path:
@@ -29,6 +87,7 @@ def atomic_write(path: PathLike, write: Callable[[str], None]) -> None:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    clean_stale(path.parent, path.name)  # leftovers of an earlier writer of this file that was killed
     tmp = temporary_name(path)
     try:
         write(str(tmp))

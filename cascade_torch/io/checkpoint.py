@@ -1,6 +1,8 @@
 """Trainer checkpoints on disk (`last.ckpt`): the format tag, the one `CheckpointError`, a safe reader.
 
-The reader never unpickles arbitrary objects (`weights_only=True`).
+The reader never unpickles arbitrary objects (`weights_only=True`) and compares the
+content checksum written with the checkpoint (`CHECKSUM_KEY`), so that bytes changed
+inside the tensor data are refused instead of being resumed from or exported.
 """
 
 from pathlib import Path
@@ -9,8 +11,11 @@ from typing import Any, Dict, Mapping
 import torch
 
 from .atomic import PathLike
+from .integrity import state_sha256
 
 CHECKPOINT_FORMAT = "cascade_torch.trainer/1"
+CHECKSUM_KEY = "sha256"
+"""Key of a trainer checkpoint that holds `state_sha256` of everything else in it."""
 
 
 class CheckpointError(ValueError):
@@ -33,6 +38,20 @@ def plain_data(obj: Any) -> Any:
     return str(obj)
 
 
+def save_checkpoint(ckpt: Mapping[str, Any], path: PathLike) -> None:
+    """Write a trainer checkpoint atomically with its content checksum under `CHECKSUM_KEY`.
+
+    Args:
+        ckpt: the checkpoint dict (tensors and plain containers; "format" set by the caller).
+        path: destination (`last.ckpt`).
+    """
+    from .atomic import atomic_torch_save
+
+    out = {k: v for k, v in ckpt.items() if k != CHECKSUM_KEY}
+    out[CHECKSUM_KEY] = state_sha256(out)  # verified by load_checkpoint: damage is never resumed from
+    atomic_torch_save(out, path)
+
+
 def load_checkpoint(path: PathLike) -> Dict[str, Any]:
     """Read a trainer checkpoint safely (`weights_only=True`: no arbitrary unpickling).
 
@@ -42,13 +61,29 @@ def load_checkpoint(path: PathLike) -> Dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {str(path)!r} does not exist")
+    size = path.stat().st_size
+    if size == 0:
+        raise CheckpointError(f"checkpoint {str(path)!r} is empty (0 bytes)")
+    with open(path, "rb") as f:
+        magic = f.read(4)
+    if magic != b"PK\x03\x04":  # torch.save writes a zip archive
+        raise CheckpointError(f"{str(path)!r} is not a trainer checkpoint (not a torch.save zip archive; "
+                              f"starts with {magic!r})")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - re-raised with the path and the reason
-        raise CheckpointError(f"checkpoint {str(path)!r} cannot be read safely: {e}") from e
+        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CheckpointError(f"checkpoint {str(path)!r} is damaged or truncated ({size} bytes), it cannot be "
+                              f"read safely: {reason}") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(
             f"{str(path)!r} is not a trainer checkpoint (expected format {CHECKPOINT_FORMAT!r})"
         )
+    want = ckpt.pop(CHECKSUM_KEY, None)
+    if want is not None:  # checkpoints of older versions carry none: nothing to compare
+        got = state_sha256(ckpt)
+        if got != want:
+            raise CheckpointError(f"checkpoint {str(path)!r} is damaged: content checksum mismatch (sha256 "
+                                  f"{got[:16]}..., expected {str(want)[:16]}... as written)")
     return ckpt
 """Value of the "format" key of every trainer checkpoint (`last.ckpt`)."""

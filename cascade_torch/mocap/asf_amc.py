@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import MocapParseError
+from .errors import MAX_ABS_VALUE, MocapParseError, check_value
 from .motion import Motion, euler_matrix, line_token_counts, read_checked, to_camera, unit_scale_of
 
 __all__ = ["AsfBone", "AsfSkeleton", "AmcFrames", "parse_asf", "parse_amc", "load_asf_amc"]
@@ -123,9 +123,7 @@ def _float(path: str, line: int, tok: str, what: str) -> float:
         v = float(tok)
     except ValueError:
         raise MocapParseError(path, line, f"found {tok!r}, expected {what} (a number)") from None
-    if not math.isfinite(v):
-        raise MocapParseError(path, line, f"found {tok!r}, expected a finite {what}")
-    return v
+    return check_value(path, line, v, what)
 
 
 def _floats(path: str, line: int, toks: list[str], n: int, what: str) -> np.ndarray:
@@ -377,8 +375,8 @@ def _parse_amc_fast(body: bytes, counts: np.ndarray, skel: AsfSkeleton) -> tuple
         vals = tok_arr[is_value].astype(np.float64).reshape(T, -1)
     except ValueError:
         return None
-    if not np.isfinite(vals).all():
-        return None
+    if not (np.isfinite(vals) & (np.abs(vals) <= MAX_ABS_VALUE)).all():
+        return None  # the exact parser names the line
     out, col = {}, 0
     for n in names:
         name = n.decode("latin-1")
@@ -442,6 +440,8 @@ def _parse_amc_exact(path: str, body: bytes, first_line: int, skel: AsfSkeleton)
                 raise MocapParseError(path, ln, f"found {v.decode('latin-1')[:40]!r} for bone {name!r}, expected a number{hint}") from None
         if not all(math.isfinite(v) for v in nums):
             raise MocapParseError(path, ln, f"bone {name!r} has a non-finite value {vals}; expected finite numbers")
+        for v in nums:
+            check_value(path, ln, v, f"value of bone {name!r}")
         current[name] = nums
     if not frames:
         raise MocapParseError(path, first_line, "no frame number line; expected frames after the header")

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import MocapParseError
+from .errors import MAX_ABS_VALUE, MocapParseError, check_value
 from .motion import LENGTH_UNITS, Motion, euler_matrix, line_token_counts, read_checked, to_camera, unit_scale_of
 
 __all__ = ["load_bvh", "BvhJoint", "infer_unit", "REFERENCE_HEIGHT_M"]
@@ -88,9 +88,7 @@ class _Header:
             val = float(tok)
         except ValueError:
             raise MocapParseError(self.path, line, f"found {tok!r}, expected {what} (a number)") from None
-        if not math.isfinite(val):
-            raise MocapParseError(self.path, line, f"found {tok!r}, expected a finite {what}")
-        return val
+        return check_value(self.path, line, val, what)
 
 
 def _parse_hierarchy(h: _Header) -> list[BvhJoint]:
@@ -304,11 +302,13 @@ def load_bvh(path: str | os.PathLike[str], unit: str | float | None = "auto") ->
                 except ValueError:
                     raise MocapParseError(path, first_line + int(k), f"found {tok.decode('latin-1')[:40]!r}, expected a number") from None
         raise
-    finite = np.isfinite(values)
+    # a huge finite value (1e300) is as damaged as NaN: FK would overflow into NaN poses
+    finite = np.isfinite(values) & (np.abs(values) <= MAX_ABS_VALUE)
     if not finite.all():
         r, c = np.argwhere(~finite)[0]
         raise MocapParseError(
-            path, first_line + int(rows[r]), f"value {values[r, c]} in column {c + 1}; expected finite numbers"
+            path, first_line + int(rows[r]),
+            f"value {values[r, c]} in column {c + 1}; expected finite numbers within +-{MAX_ABS_VALUE:g}"
         )
 
     # ---- forward kinematics over all frames, in source units, source axes

@@ -8,9 +8,19 @@ the bad file, skip it and go on with the others.
 
 from __future__ import annotations
 
+import math
 import os
 
-__all__ = ["MocapParseError"]
+__all__ = ["MAX_ABS_VALUE", "MocapParseError", "check_value"]
+
+MAX_ABS_VALUE = 1e6
+"""Largest magnitude a mocap number may have (in the file's own units).
+
+Real channel values are angles in degrees (a few thousand at most, even for
+unwrapped spins) and lengths in mm/cm/inches (a few thousand for a room-sized
+capture); 1e6 is far beyond both. A larger value (e.g. `1e300`) is damage: it
+is finite, yet FK on it overflows into NaN poses, so the readers refuse it
+with the file and line instead."""
 
 
 class MocapParseError(ValueError):
@@ -33,3 +43,16 @@ class MocapParseError(ValueError):
 
     def __reduce__(self):  # keep the attributes across pickling (multiprocessing workers)
         return (type(self), (self.path, self.line, self.reason))
+
+
+def check_value(path: str | os.PathLike[str], line: int | None, value: float, what: str) -> float:
+    """`value` if it is finite and no larger than `MAX_ABS_VALUE` in magnitude.
+
+    Raises:
+        MocapParseError: naming the file, the line, the value and the bound.
+    """
+    if not math.isfinite(value):
+        raise MocapParseError(path, line, f"found {value!r}, expected a finite {what}")
+    if abs(value) > MAX_ABS_VALUE:
+        raise MocapParseError(path, line, f"found {value!r}, expected {what} within +-{MAX_ABS_VALUE:g} (damaged file?)")
+    return value

@@ -236,6 +236,16 @@ class Motion:
             raise ValueError(f"offsets has shape {self.offsets.shape}, expected ({K}, 3)")
         if any(not 0 <= e < K for e in self.end_sites):
             raise ValueError(f"end_sites {self.end_sites} hold an index outside 0..{K - 1}")
+        # the poses after FK: a value the readers let through must still never yield NaN joints
+        for name, arr in (("positions", self.positions), ("rotations", self.rotations), ("offsets", self.offsets)):
+            bad = ~np.isfinite(arr)
+            if bad.any():
+                at = np.argwhere(bad)[0]
+                where = f"frame {int(at[0])}, joint {self.joint_names[int(at[1])]!r}" if arr.ndim >= 3 else \
+                    f"joint {self.joint_names[int(at[0])]!r}"
+                raise MocapParseError(self.source or "<motion>", None,
+                                      f"{name} after forward kinematics are not finite at {where}; "
+                                      f"expected finite poses (damaged or absurd channel values?)")
 
     @property
     def num_frames(self) -> int:

@@ -37,6 +37,7 @@ Checkpoints (`save` / `load`) are a safetensors file: tensors plus a JSON header
 import dataclasses
 import hashlib
 import json
+import logging
 import math
 import os
 import time
@@ -49,6 +50,7 @@ from torch import Tensor, nn
 from .. import __version__
 from ..evaluation.metrics import exact_mean, group_errors_cm
 from ..io.checkpoint import CheckpointError
+from ..io.integrity import tensors_sha256
 from ..skeleton.definition import Skeleton
 from .features import (
     FEATURE_MODES,
@@ -63,6 +65,7 @@ from .features import (
     source_len,
     source_select,
 )
+from .inputs import check_inputs
 from .init import DEFAULT_ROOT, fit_root_offset, foreground_points, mean_shift, pose_from_mode, root_mode
 from .objectives import (
     FEATURE_FRAMES,
@@ -77,6 +80,8 @@ from .objectives import (
     root_frame_from_joints,
     step_loss,
 )
+
+log = logging.getLogger("cascade_torch.model")
 
 FORMAT = "cascade_torch.cascade"
 FORMAT_VERSION = 1
@@ -418,6 +423,41 @@ class Stage(nn.Module):
         return self.beta * self.regressor(x)
 
 
+CHECKSUM_KEY = "sha256"
+"""Header entry of a model file that holds `tensors_sha256` of its tensors and the rest of the header."""
+
+
+def _canonical_header(header: Dict[str, Any]) -> str:
+    """The header as sorted-key JSON without the checksum entry (what the checksum covers)."""
+    return json.dumps({k: v for k, v in header.items() if k != CHECKSUM_KEY}, sort_keys=True)
+
+
+def _check_safetensors_frame(path: str) -> None:
+    """Refuse an empty, truncated or non-safetensors file with a plain reason.
+
+    safetensors itself reports a file that is not one of its own as "header too large",
+    which misleads; the first 8 bytes are the little-endian header size, so a bound on
+    it against the file size tells these cases apart.
+
+    Raises:
+        CheckpointError: naming the file and what is wrong with it.
+    """
+    size = os.path.getsize(path)
+    if size == 0:
+        raise CheckpointError(f"{path} is empty (0 bytes); expected a model file")
+    with open(path, "rb") as f:
+        head = f.read(9)
+    if head[:2] == b"PK":
+        raise CheckpointError(f"{path} is a zip archive (a trainer checkpoint or TorchScript file?), not a "
+                              f"safetensors model file; a trainer checkpoint must end in .ckpt")
+    if len(head) < 9:
+        raise CheckpointError(f"{path} is {size} bytes: too short for a safetensors model file (truncated?)")
+    n = int.from_bytes(head[:8], "little")
+    if head[8:9] != b"{" or n > size - 8:
+        raise CheckpointError(f"{path} is not a safetensors model file or is truncated (its first 8 bytes give a "
+                              f"header of {n} bytes in a file of {size} bytes)")
+
+
 class CascadedPoseRegressor(nn.Module):
     """Depth image -> pose q (B, 38) and joints (B, J, 3) by the paper's Algorithm 2.
 
@@ -500,6 +540,7 @@ class CascadedPoseRegressor(nn.Module):
     def forward_with_valid(self, depth: Tensor, bones: Optional[Tensor] = None) -> Tuple[Tensor, Tensor, Tensor]:
         """Like `forward`, plus valid (B,) bool: False where the frame had no foreground
         (those frames return the initial pose unchanged)."""
+        check_inputs(depth, bones, None, int(self.default_bones.shape[0]), int(self.a_pose.shape[0]))
         if depth.dim() != 3 or depth.shape[1] != self.height or depth.shape[2] != self.width:
             raise ValueError(f"depth must have shape (B, {self.height}, {self.width}), got {depth.shape}")
         # row-major, so that a view of a batch predicts the same bits as its copy
@@ -578,7 +619,11 @@ class CascadedPoseRegressor(nn.Module):
 
         from ..io.atomic import atomic_write
 
-        tensors, meta = self.tensors(), {"cascade_torch": json.dumps(self.header())}
+        tensors, header = self.tensors(), self.header()
+        # the checksum lives inside the one header entry (a second metadata key could be
+        # serialised in any order, and the same model must give the same bytes)
+        header[CHECKSUM_KEY] = tensors_sha256(tensors, _canonical_header(header))
+        meta = {"cascade_torch": json.dumps(header)}
         atomic_write(path, lambda tmp: save_file(tensors, tmp, metadata=meta))
 
     @classmethod
@@ -631,15 +676,31 @@ class CascadedPoseRegressor(nn.Module):
         path = os.fspath(path)
         if not os.path.isfile(path):
             raise FileNotFoundError(f"no checkpoint at {path}")
+        _check_safetensors_frame(path)
         try:
             with safe_open(path, framework="pt") as f:
                 meta = f.metadata() or {}
                 tensors = {k: f.get_tensor(k) for k in f.keys()}
         except Exception as e:  # safetensors raises its own error types
-            raise CheckpointError(f"{path} is not a safetensors cascade checkpoint: {e}") from None
+            raise CheckpointError(f"{path} is not a safetensors cascade checkpoint (damaged?): {e}") from None
         if "cascade_torch" not in meta:
             raise CheckpointError(f"{path} has no cascade_torch header")
-        return cls.from_parts(json.loads(meta["cascade_torch"]), tensors, skeleton)
+        try:
+            header = json.loads(meta["cascade_torch"])
+        except ValueError as e:
+            raise CheckpointError(f"{path}: its cascade_torch header is not valid JSON (damaged file?): {e}") from None
+        if not isinstance(header, dict):
+            raise CheckpointError(f"{path}: its cascade_torch header is not a JSON object (damaged file?)")
+        want = header.pop(CHECKSUM_KEY, None)
+        if want is None:
+            # files written before checksums existed: nothing to compare, they still load
+            log.info("%s carries no content checksum (written by an older version); not verified", path)
+        else:
+            got = tensors_sha256(tensors, _canonical_header(header))
+            if got != want:
+                raise CheckpointError(f"{path} is damaged: content checksum mismatch (sha256 {got[:16]}... of its "
+                                      f"tensors and header, expected {str(want)[:16]}... as written)")
+        return cls.from_parts(header, tensors, skeleton)
 
 
 # ----------------------------------------------------------------------- training

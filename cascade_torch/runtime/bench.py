@@ -31,7 +31,7 @@ from typing import Any, Callable, Dict, List, Sequence, Tuple
 import torch
 from torch import Tensor
 
-from .export import META_FILE, ExportError
+from .export import META_FILE, ExportError, verify_archive
 
 DEFAULT_CAMERA = {"width": 512, "height": 424, "fx": 365.5, "fy": 365.5, "cx": 255.5, "cy": 211.5,
                   "near": 0.5, "far": 4.5}
@@ -137,6 +137,7 @@ def load_model_file(path: Path) -> Dict[str, Any]:
         meta_path = path.with_suffix(".json")
         meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
         return {"fn": lambda x: mod(x), "meta": meta, "kind": "compiled", "batch": meta.get("aoti_batch", 1)}
+    verify_archive(path)  # a damaged file is refused, never timed
     extra = {META_FILE: ""}
     try:
         mod = torch.jit.load(str(path), _extra_files=extra)

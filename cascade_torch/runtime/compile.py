@@ -36,6 +36,7 @@ from torch import Tensor, nn
 
 from .. import BACKGROUND
 from ..model.init import is_foreground, mean_shift_cm, pose_from_mode
+from ..model.inputs import check_inputs
 
 __all__ = ["FastCascade", "FastStage", "RuntimeBuildError", "forest_arrays", "block_tables", "fk_plan",
            "stage_schedule", "compose_affine", "grid_rays", "foreground_points_fast"]
@@ -1132,6 +1133,7 @@ class FastCascade(nn.Module):
         Returns:
             q: (B, 38). joints: (B, J, 3) metres, camera frame.
         """
+        check_inputs(depth, bones, q_init, self.n_bones, self.n_dof)
         depth = self.fit_input(depth)
         B = depth.shape[0]
         zb = self._bones(bones, B)

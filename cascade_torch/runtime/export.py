@@ -13,8 +13,10 @@ process that never imports `cascade_torch`:
 
 Metadata ride along as extra files in the archive: `meta.json` (format, package
 and torch versions, objective, camera, joint / DOF / bone names, default bones,
-stage layout, parity check) and `config.json` (the cascade's training config);
-read them with `torch.jit.load(FILE, _extra_files={"meta.json": ""})`. Before
+stage layout, parity check), `config.json` (the cascade's training config) and
+`integrity.json` (the SHA-256 of the archive's other records: code, constants,
+tensor data; `verify_archive` compares it, as `infer` and `bench` do before
+loading); read them with `torch.jit.load(FILE, _extra_files={"meta.json": ""})`. Before
 writing, the export compares the scripted module with the eager model on rendered
 frames and fails if any joint differs by more than `tol` metres. The file is
 written under a temporary name and renamed (atomic). `format=aoti` additionally
@@ -22,6 +24,7 @@ writes an AOTInductor package `FILE.pt2` (C++ compiled; needs a compiler at expo
 time only), loaded with `torch._inductor.aoti_load_package`.
 """
 
+import io
 import json
 import os
 import time
@@ -33,6 +36,8 @@ from torch import Tensor, nn
 
 from .. import BACKGROUND, __version__
 from ..io.atomic import atomic_write, file_sha256
+from ..io.integrity import INTEGRITY_RECORD as INTEGRITY_FILE
+from ..io.integrity import IntegrityError, archive_sha256
 
 EXPORT_FORMAT = "cascade_torch.export"
 EXPORT_VERSION = 1
@@ -197,7 +202,10 @@ def export(checkpoint: Path, out: Path, fmt: str = "torchscript", check: bool = 
     if not checkpoint.is_file():
         raise ExportError(f"checkpoint {str(checkpoint)!r} does not exist")
     t0 = time.perf_counter()
-    model = load_model(checkpoint).eval()
+    try:
+        model = load_model(checkpoint).eval()
+    except (ValueError, KeyError, OSError, RuntimeError) as e:  # CheckpointError is a ValueError
+        raise ExportError(f"cannot export {str(checkpoint)!r}: {e}") from None
     log(f"loaded {checkpoint} ({len(model.stages)} stages, objective {model.objective}) "
         f"in {time.perf_counter() - t0:.1f} s")
     t0 = time.perf_counter()
@@ -218,7 +226,7 @@ def export(checkpoint: Path, out: Path, fmt: str = "torchscript", check: bool = 
     cfg = {"config": dict(model.config_dict), "header": model.header() if hasattr(model, "header") else {}}
     extra = {META_FILE: json.dumps(meta, indent=1), CONFIG_FILE: json.dumps(cfg, indent=1, default=str)}
     if fmt in ("torchscript", "both"):
-        atomic_write(out, lambda p: torch.jit.save(scripted, p, _extra_files=extra))
+        save_with_digest(scripted, out, extra)
         log(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
     if fmt in ("aoti", "both"):
         pt2 = out if fmt == "aoti" else out.with_suffix(".pt2")
@@ -253,6 +261,70 @@ def export_aoti(module: nn.Module, out: Path, frames: Tensor, meta: Optional[Dic
         atomic_write(out.with_suffix(".json"), lambda p: Path(p).write_text(json.dumps(m, indent=1)))
     log(f"wrote {out} (AOTInductor, batch 1, {out.stat().st_size / 1e6:.2f} MB) in {time.perf_counter() - t0:.1f} s")
     return out
+
+
+def save_with_digest(scripted: torch.jit.ScriptModule, out: Path, extra: Mapping[str, str]) -> str:
+    """`torch.jit.save` to `out` (atomically) with `integrity.json` holding the archive's SHA-256.
+
+    The digest covers every record but its own, so it can be computed from a first
+    save in memory and written with the second; the written file is read back
+    and compared, so a non-reproducible save fails here and not at the user's load.
+
+    Returns:
+        the hex digest.
+    """
+    buf = io.BytesIO()
+    torch.jit.save(scripted, buf, _extra_files=dict(extra))
+    digest = archive_sha256(io.BytesIO(buf.getvalue()))
+    files = dict(extra)
+    files[INTEGRITY_FILE] = json.dumps({"sha256": digest, "covers": "every archive record but this one"})
+
+    def write(p: str) -> None:
+        torch.jit.save(scripted, p, _extra_files=files)
+        if archive_sha256(p) != digest:
+            raise ExportError("torch.jit.save wrote different bytes for the same module; cannot checksum the file")
+
+    atomic_write(out, write)
+    return digest
+
+
+def verify_archive(path: Path) -> Optional[bool]:
+    """Compare an exported file's records with the digest in its `integrity.json`.
+
+    Returns:
+        True when it matches, None when the file carries no digest (exported by an
+        older version, or not a zip archive at all: the loader then says what it is).
+
+    Raises:
+        ExportError: the file is damaged (checksum mismatch, bad record CRC, truncated).
+    """
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = [n for n in z.namelist() if n.endswith("/extra/" + INTEGRITY_FILE)]
+            if not names:
+                return None
+            want = json.loads(z.read(names[0]).decode()).get("sha256")
+    except zipfile.BadZipFile:
+        size = path.stat().st_size
+        if size == 0:
+            raise ExportError(f"{path} is empty (0 bytes); expected an exported model") from None
+        with open(path, "rb") as f:
+            if f.read(4) == b"PK\x03\x04":  # begins as a zip archive but has no readable end: cut short
+                raise ExportError(f"{path} is damaged or truncated: a zip archive without its central directory "
+                                  f"({size} bytes)") from None
+        return None
+    except (ValueError, OSError, EOFError) as e:
+        raise ExportError(f"{path} is damaged: its {INTEGRITY_FILE} cannot be read ({e})") from None
+    try:
+        got = archive_sha256(path)
+    except IntegrityError as e:
+        raise ExportError(f"{path} is damaged: {e}") from None
+    if got != want:
+        raise ExportError(f"{path} is damaged: checksum mismatch (sha256 {got[:16]}... of its records, expected "
+                          f"{str(want)[:16]}... as exported)")
+    return True
 
 
 def read_metadata(path: Path) -> Dict[str, Any]:

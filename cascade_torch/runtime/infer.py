@@ -42,7 +42,7 @@ from ..camera.depth_io import extract_foreground, fit_to_camera, read_depth
 from ..evaluation.draw import (JOINT_RGB, colour_depth, draw_skeleton, project_joints, side_colours, to_bgr,
                                write_caption)
 from ..io.atomic import atomic_write
-from .export import META_FILE
+from .export import META_FILE, ExportError, verify_archive
 
 
 class InferError(ValueError):
@@ -67,6 +67,10 @@ class Estimator:
         meta: Dict[str, Any] = {}
         extra = {META_FILE: ""}
         mod = None
+        try:
+            verify_archive(path)  # a damaged exported file is refused before torch loads it
+        except ExportError as e:
+            raise InferError(str(e)) from None
         try:
             mod = torch.jit.load(str(path), _extra_files=extra)
             meta = json.loads(extra[META_FILE]) if extra[META_FILE] else {}

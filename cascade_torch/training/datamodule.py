@@ -20,7 +20,7 @@ log = logging.getLogger("cascade_torch.module")
 _CACHE_VERSION = 1
 # Keys of the data config that do not change the frames: where they go, which split is read,
 # and the builder's parallelism (its output is the same for any number of workers / threads).
-_NOT_HASHED = ("path", "output", "protocol", "workers", "threads", "prefetch")
+_NOT_HASHED = ("path", "output", "protocol", "workers", "threads", "prefetch", "verify", "on_error")
 
 
 def _container(node: Any) -> Any:
@@ -97,7 +97,11 @@ class DepthDataModule:
         given = self.data_cfg.get("path")
         self.path = Path(given) if given else self.cache_dir / self.hash
         self.built_now = False
+        self.rebuilt_damaged = False
+        self._checked = False
         self.build_seconds = 0.0
+        # the files were checked in prepare_data; the split readers need not hash them again
+        self.verify = str(self.data_cfg.get("verify", "full"))
         self._datasets: Dict[str, Any] = {}
 
     @classmethod
@@ -106,19 +110,62 @@ class DepthDataModule:
         return cls(cfg.data, cfg.get("camera"), cfg.get("body"), int(cfg.get("seed", 0)),
                    cfg.paths.dataset_cache, protocol)
 
+    def _verified(self) -> bool:
+        """Whether the folder at `self.path` is a finished dataset whose files match its manifest.
+
+        Raises:
+            DatasetError: it is damaged and is the user's (`data.path`), not our cache.
+        """
+        from ..data.dataset import MANIFEST, DatasetError, verify_files
+
+        if not (self.path / MANIFEST).is_file():
+            return False
+        if self._checked:
+            return True
+        try:
+            try:
+                manifest = json.loads((self.path / MANIFEST).read_text(encoding="utf-8"))
+            except (OSError, ValueError) as e:
+                raise DatasetError(f"{self.path} is damaged: its {MANIFEST} cannot be read ({e})") from None
+            verify_files(self.path, manifest if isinstance(manifest, dict) else {}, self.verify)
+        except DatasetError as e:
+            if self.data_cfg.get("path"):
+                raise DatasetError(f"data.path: {e}; rebuild it or pass another data.path") from None
+            # our own cache: never train on it; move it aside and build it again
+            log.warning("cached dataset %s is damaged (%s); rebuilding it", self.path, e)
+            import os
+            import shutil
+
+            aside = self.path.with_name(f"{self.path.name}.damaged.partial-{os.getpid()}")
+            os.replace(self.path, aside)
+            shutil.rmtree(aside, ignore_errors=True)
+            self.rebuilt_damaged = True
+            return False
+        self._checked = True
+        return True
+
     def prepare_data(self) -> None:
-        """Build the dataset into the cache unless it is there (or `data.path` is given)."""
+        """Build the dataset into the cache unless it is there (or `data.path` is given).
+
+        Either way the dataset's files are first compared with the checksums of its
+        manifest (`data.verify`: full by default, once per run; quick; none): a damaged
+        cache is rebuilt, a damaged `data.path` is refused.
+
+        Raises:
+            FileNotFoundError: `data.path` is not a finished dataset.
+            DatasetError: `data.path` is damaged.
+        """
         from ..data.dataset import MANIFEST
 
         if self.data_cfg.get("path"):
-            if not (self.path / MANIFEST).is_file():
+            if not self._verified():
                 raise FileNotFoundError(f"data.path: {self.path} is not a finished dataset (no {MANIFEST})")
             return
-        if (self.path / MANIFEST).is_file():
+        if (self.path / MANIFEST).is_file() and self._verified():
             return
         # One builder per dataset, also across the parallel jobs of a sweep.
         with _file_lock(self.cache_dir / f".{self.hash}.lock"):
-            if (self.path / MANIFEST).is_file():
+            if (self.path / MANIFEST).is_file() and self._verified():
                 return
             from omegaconf import OmegaConf
 
@@ -133,6 +180,7 @@ class DepthDataModule:
             summary = build(cfg)
             self.build_seconds = time.perf_counter() - t0
             self.built_now = True
+            self._checked = True  # just written and renamed into place by this process
             log.info("dataset built: %s frames in %.1f s", summary.get("frames"), self.build_seconds)
             (self.cache_dir / f"{self.hash}.spec.json").write_text(json.dumps(self.spec, indent=1, sort_keys=True))
 
@@ -148,7 +196,7 @@ class DepthDataModule:
         from ..data.dataset import DepthDataset
 
         if split not in self._datasets:
-            ds = DepthDataset(self.path, split=split, protocol=self.protocol)
+            ds = DepthDataset(self.path, split=split, protocol=self.protocol, verify="none" if self._checked else "quick")
             self._datasets[split] = ds if len(ds) > 0 else None
         return self._datasets[split]
 

@@ -29,8 +29,8 @@ import time
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence
 
-from ..io.atomic import PathLike, atomic_torch_save
-from ..io.checkpoint import CHECKPOINT_FORMAT, CheckpointError, load_checkpoint, plain_data
+from ..io.atomic import PathLike
+from ..io.checkpoint import CHECKPOINT_FORMAT, CheckpointError, load_checkpoint, plain_data, save_checkpoint
 from .callbacks import Callback, ModelCheckpoint, ProgressBar
 from .loggers import TensorBoardLogger, flatten_logs
 
@@ -126,7 +126,7 @@ class Trainer:
             "callbacks": {cb.state_key: cb.state_dict() for cb in self.callbacks},
             "config": self.config_text or "",
         }
-        atomic_torch_save(ckpt, path)
+        save_checkpoint(ckpt, path)  # with its content checksum
 
     def _restore(self, ckpt_path: PathLike) -> None:
         ckpt = load_checkpoint(ckpt_path)
