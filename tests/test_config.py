@@ -147,6 +147,10 @@ def test_model_file_of_another_skeleton_is_refused_by_evaluate(tmp_path):
         meta, tensors = f.metadata(), {k: f.get_tensor(k) for k in f.keys()}
     header = json.loads(meta["cascade_torch"])
     header["skeleton"]["joint_names"] = header["skeleton"]["joint_names"][:-1]
+    # a sound file of another skeleton: its checksum matches its (changed) header
+    from cascade_torch.io.integrity import tensors_sha256
+    from cascade_torch.model.cascade import CHECKSUM_KEY, _canonical_header
+    header[CHECKSUM_KEY] = tensors_sha256(tensors, _canonical_header(header))
     bad = tmp_path / "other.safetensors"
     save_file(tensors, str(bad), metadata={"cascade_torch": json.dumps(header)})
     with pytest.raises(ConfigError, match="checkpoint: .*another skeleton"):

@@ -191,3 +191,20 @@ def test_shared_mocap_build(tmp_path):
     ds = DepthDataset(tmp_path / "m", split="all")
     assert all(c.split("/")[0] in ("cmu", "cmu_bvh", "bandai1") for c in ds.clip_ids)
     assert (ds.batch(np.arange(16))["labels"] > 0).any((1, 2)).all()
+
+
+def test_bad_clip_stops_or_is_skipped(tmp_path):
+    """data.on_error: stop (default) names the clip; skip leaves it out; never a NaN pose."""
+    from cascade_torch.testing.fuzz import SYNTH_BVH
+
+    (tmp_path / "clips").mkdir()
+    (tmp_path / "clips" / "huge.bvh").write_bytes(SYNTH_BVH.replace(b"2 100 0 10", b"2 1e300 0 10"))
+    base = COMMON + ["+data=cmu", f"data.source.root={tmp_path}", "data.source.paths=[clips]",
+                     f"data.output={tmp_path / 'out'}"]
+    with pytest.raises(B.BuildClipError, match="huge.bvh"):
+        B.build(_cfg(base))
+    with pytest.raises(ValueError, match="no frames"):  # the only clip was skipped
+        B.build(_cfg(base + ["+data.on_error=skip"]))
+    with pytest.raises(B.BuildConfigError, match="on_error"):
+        B.build(_cfg(base + ["+data.on_error=maybe"]))
+    assert not (tmp_path / "out").exists()

@@ -9,7 +9,6 @@ with a reason otherwise) and small synthetic files always.
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import random
@@ -523,3 +522,23 @@ def test_stale_temporaries_of_dead_processes_are_cleaned(tmp_path: Path) -> None
     removed = {q.name for q in clean_stale(tmp_path)}
     assert removed == {f".other.{dead}.tmp", f"ds.partial-{dead}"}
     assert (tmp_path / f"ds.partial-{alive}").exists()
+
+
+def test_resume_logs_each_stage_once(tmp_path: Path) -> None:
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+
+    from cascade_torch.training.loggers import TensorBoardLogger
+
+    first = TensorBoardLogger(tmp_path)
+    for step in (1, 2, 3):  # stage 3 logged, then the process was killed before its checkpoint
+        first.log_metrics({"train": {"loss": float(step)}}, step=step)
+    first.finalize()
+    resumed = TensorBoardLogger(tmp_path)
+    resumed.set_purge_step(3)  # the checkpoint holds 2 stages
+    resumed.log_metrics({"train": {"loss": 30.0}}, step=3)
+    resumed.finalize()
+    seen = []
+    for f in sorted((tmp_path / "tensorboard").glob("events.out.tfevents.*")):
+        for ev in EventFileLoader(str(f)).Load():
+            seen += [(ev.step, v.tag) for v in ev.summary.value]
+    assert sorted(seen) == [(1, "train/loss"), (2, "train/loss"), (3, "train/loss")]

@@ -67,8 +67,8 @@ def load_checkpoint(path: PathLike) -> Dict[str, Any]:
     with open(path, "rb") as f:
         magic = f.read(4)
     if magic != b"PK\x03\x04":  # torch.save writes a zip archive
-        raise CheckpointError(f"{str(path)!r} is not a trainer checkpoint (not a torch.save zip archive; "
-                              f"starts with {magic!r})")
+        raise CheckpointError(f"{str(path)!r} cannot be read as a trainer checkpoint: not a torch.save zip "
+                              f"archive (starts with {magic!r})")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - re-raised with the path and the reason

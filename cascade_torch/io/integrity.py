@@ -20,6 +20,7 @@ import hashlib
 import math
 import os
 import zipfile
+import zlib
 from typing import Any, Iterable, Mapping, Optional, Tuple
 
 import torch
@@ -131,7 +132,8 @@ def archive_sha256(source: Any) -> str:
             for name, data in _archive_records(z):
                 h.update(f"{name}\0{len(data)}\0".encode())
                 h.update(data)
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError, ValueError) as e:
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError, ValueError, zlib.error, KeyError,
+            NotImplementedError, RuntimeError) as e:  # what zipfile raises on changed headers or data
         raise IntegrityError(f"the archive is damaged or truncated ({e})") from None
     return h.hexdigest()
 

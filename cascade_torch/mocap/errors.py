@@ -54,5 +54,6 @@ def check_value(path: str | os.PathLike[str], line: int | None, value: float, wh
     if not math.isfinite(value):
         raise MocapParseError(path, line, f"found {value!r}, expected a finite {what}")
     if abs(value) > MAX_ABS_VALUE:
-        raise MocapParseError(path, line, f"found {value!r}, expected {what} within +-{MAX_ABS_VALUE:g} (damaged file?)")
+        raise MocapParseError(path, line,
+                              f"found {value!r}, expected {what} within +-{MAX_ABS_VALUE:g} (damaged file?)")
     return value

@@ -28,6 +28,7 @@ import io
 import json
 import os
 import time
+import zlib
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
@@ -315,8 +316,8 @@ def verify_archive(path: Path) -> Optional[bool]:
                 raise ExportError(f"{path} is damaged or truncated: a zip archive without its central directory "
                                   f"({size} bytes)") from None
         return None
-    except (ValueError, OSError, EOFError) as e:
-        raise ExportError(f"{path} is damaged: its {INTEGRITY_FILE} cannot be read ({e})") from None
+    except (ValueError, OSError, EOFError, KeyError, NotImplementedError, RuntimeError, zlib.error) as e:
+        raise ExportError(f"{path} is damaged: its {INTEGRITY_FILE} cannot be read ({type(e).__name__}: {e})") from None
     try:
         got = archive_sha256(path)
     except IntegrityError as e:

@@ -160,7 +160,7 @@ def _replace_number(data: bytes, rng: random.Random, value: bytes, after: float 
 
 def _drop_token(data: bytes, rng: random.Random) -> bytes:
     lines = _lines(data)
-    cand = [i for i, l in enumerate(lines) if len(l.split()) >= 2 and _NUMBER.search(l)]
+    cand = [i for i, ln in enumerate(lines) if len(ln.split()) >= 2 and _NUMBER.search(ln)]
     if not cand:
         return data[:-1]
     i = rng.choice(cand[len(cand) // 2:])  # mostly frame lines, where the channel count matters
@@ -172,7 +172,7 @@ def _drop_token(data: bytes, rng: random.Random) -> bytes:
 
 def _extra_token(data: bytes, rng: random.Random) -> bytes:
     lines = _lines(data)
-    cand = [i for i, l in enumerate(lines) if _NUMBER.search(l)]
+    cand = [i for i, ln in enumerate(lines) if _NUMBER.search(ln)]
     if not cand:
         return data + b" 1"
     i = rng.choice(cand[len(cand) // 2:])
@@ -190,7 +190,7 @@ def _drop_line(data: bytes, rng: random.Random) -> bytes:
 
 def _drop_section(data: bytes, rng: random.Random) -> bytes:
     lines = _lines(data)
-    heads = [i for i, l in enumerate(lines) if l.strip().startswith((b":", b"MOTION", b"HIERARCHY", b"Frames:",
+    heads = [i for i, ln in enumerate(lines) if ln.strip().startswith((b":", b"MOTION", b"HIERARCHY", b"Frames:",
                                                                       b"Frame Time", b"begin", b"End Site"))]
     if not heads:
         return _drop_line(data, rng)
@@ -233,9 +233,9 @@ def mutate(data: bytes, rng: random.Random, name: Optional[str] = None) -> Tuple
 def _bvh_excerpt(text: bytes, frames: int) -> bytes:
     """The hierarchy and the first `frames` frames of a BVH file (real numbers, small file)."""
     lines = text.replace(b"\r\n", b"\n").split(b"\n")
-    i = next(k for k, l in enumerate(lines) if l.strip().startswith(b"Frame Time"))
-    body = [l for l in lines[i + 1:] if l.strip()][:frames]
-    head = [re.sub(rb"Frames:\s*\d+", b"Frames: " + str(len(body)).encode(), l) for l in lines[:i + 1]]
+    i = next(k for k, ln in enumerate(lines) if ln.strip().startswith(b"Frame Time"))
+    body = [ln for ln in lines[i + 1:] if ln.strip()][:frames]
+    head = [re.sub(rb"Frames:\s*\d+", b"Frames: " + str(len(body)).encode(), ln) for ln in lines[:i + 1]]
     return b"\n".join(head + body) + b"\n"
 
 

@@ -196,7 +196,8 @@ class DepthDataModule:
         from ..data.dataset import DepthDataset
 
         if split not in self._datasets:
-            ds = DepthDataset(self.path, split=split, protocol=self.protocol, verify="none" if self._checked else "quick")
+            level = "none" if self._checked else "quick"  # checked whole in prepare_data already
+            ds = DepthDataset(self.path, split=split, protocol=self.protocol, verify=level)
             self._datasets[split] = ds if len(ds) > 0 else None
         return self._datasets[split]
 

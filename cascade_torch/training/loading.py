@@ -36,5 +36,6 @@ def load_model(path: PathLike):
         try:
             return CascadeModule.model_from_state(ckpt["module"])
         except (KeyError, TypeError, RuntimeError) as e:
-            raise CheckpointError(f"checkpoint {str(p)!r} holds no usable model state: {type(e).__name__}: {e}") from None
+            raise CheckpointError(f"checkpoint {str(p)!r} holds no usable model state: "
+                                  f"{type(e).__name__}: {e}") from None
     return CascadedPoseRegressor.load(p)

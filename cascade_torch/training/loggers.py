@@ -2,8 +2,9 @@
 """
 
 import math
+import struct
 from pathlib import Path
-from typing import Any, Dict, Mapping, Optional, Union
+from typing import Any, Dict, List, Mapping, Optional, Union
 
 import torch
 
@@ -37,8 +38,15 @@ class TensorBoardLogger:
         return self.save_dir / self.name if self.name else self.save_dir
 
     def set_purge_step(self, step: Optional[int]) -> None:
-        """Purge events at steps >= `step` when the writer opens (used on resume)."""
+        """Purge events at steps >= `step` when the writer opens (used on resume).
+
+        Besides TensorBoard's own purge marker (which only its UI honours), the event
+        files already on disk are rewritten without those events, so that any reader
+        of the folder sees each stage once.
+        """
         self._purge_step = step
+        if step is not None and self._writer is None:
+            drop_events_from(self.log_dir, step)
 
     @property
     def experiment(self):
@@ -97,6 +105,58 @@ class TensorBoardLogger:
         if self._writer is not None:
             self._writer.close()
             self._writer = None
+
+
+def _records(data: bytes) -> List[bytes]:
+    """The payloads of a TFRecord file (length, masked CRC, data, masked CRC); stops at a torn tail."""
+    out, pos = [], 0
+    while pos + 12 <= len(data):
+        (n,) = struct.unpack("<Q", data[pos:pos + 8])
+        end = pos + 12 + n + 4
+        if end > len(data):
+            break  # the killed process was writing this record: drop it
+        out.append(data[pos + 12:pos + 12 + n])
+        pos = end
+    return out
+
+
+def drop_events_from(log_dir: PathLike, step: int) -> int:
+    """Rewrite the event files in `log_dir` without the events at steps >= `step`.
+
+    The events a killed run logged after its last checkpoint are logged again by the
+    resumed run; without this every reader but TensorBoard's UI would see them twice.
+    Files are replaced atomically; the file-version header events (step 0) are kept.
+
+    Returns:
+        the number of events dropped.
+    """
+    try:
+        from tensorboard.compat.proto.event_pb2 import Event
+        from tensorboard.summary.writer.record_writer import masked_crc32c
+    except ImportError:  # pragma: no cover - tensorboard comes with the logger's dependency
+        return 0
+    from ..io.atomic import atomic_write_bytes
+
+    dropped = 0
+    for f in sorted(Path(log_dir).glob("events.out.tfevents.*")) if Path(log_dir).is_dir() else []:
+        kept, n_drop = [], 0
+        for rec in _records(f.read_bytes()):
+            ev = Event()
+            try:
+                ev.ParseFromString(rec)
+            except Exception:  # noqa: BLE001 - a damaged record is dropped with the rest of the tail
+                break
+            # session-log markers (the purge marker itself) and the version header stay
+            if ev.step >= step and ev.HasField("summary"):
+                n_drop += 1
+                continue
+            kept.append(rec)
+        if n_drop:
+            out = b"".join(struct.pack("<Q", len(r)) + struct.pack("<I", masked_crc32c(struct.pack("<Q", len(r))))
+                           + r + struct.pack("<I", masked_crc32c(r)) for r in kept)
+            atomic_write_bytes(f, out)
+            dropped += n_drop
+    return dropped
 
 
 def flatten_logs(logs: Mapping[str, Any], prefix: str = "", sep: str = "/") -> Dict[str, float]:

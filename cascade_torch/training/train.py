@@ -202,8 +202,10 @@ def _fit_and_test(cfg: DictConfig, ckpt_path: Optional[Path], out_dir: Path, t_s
         "protocol": datamodule.protocol,
         "test": test, "val": val,
         "accuracy_curve": primary.get("accuracy_curve"),
+        # both over the whole run: the stages fitted by earlier (killed) processes count in both
         "train_time_s": trainer.fit_time_s,
-        "total_time_s": time.perf_counter() - t_start,
+        "total_time_s": time.perf_counter() - t_start + trainer.resumed_fit_time_s,
+        "this_process_time_s": time.perf_counter() - t_start,
         "dataset": datamodule.describe(),
         "history": trainer.history,
         "overrides": _task_overrides(),

@@ -88,6 +88,7 @@ class Trainer:
         self.history: List[Dict[str, Any]] = []
         self.callback_metrics: Dict[str, Any] = {}
         self.fit_time_s: float = 0.0
+        self.resumed_fit_time_s: float = 0.0
         self.fitting = False
         self.between_stages = True
         self.state = "initialized"
@@ -143,6 +144,8 @@ class Trainer:
         tr = ckpt.get("trainer", {})
         self.history = list(tr.get("history", []))
         self.fit_time_s = float(tr.get("fit_time_s", 0.0))
+        # fitting time of the processes before this one (the run summary adds it to this one's wall time)
+        self.resumed_fit_time_s = self.fit_time_s
         states = ckpt.get("callbacks", {})
         for cb in self.callbacks:
             if cb.state_key in states:
@@ -168,7 +171,7 @@ class Trainer:
                 # Stage k logs at step k; a killed process may have logged stage k + 1 without
                 # checkpointing it: TensorBoard drops those events of the old file.
                 self.logger.set_purge_step(self.global_step + 1 if ckpt_path is not None else None)
-                if self.config_text:
+                if self.config_text and ckpt_path is None:  # a resumed run's config is already there
                     self.logger.log_text("config", self.config_text)
             if hasattr(module, "set_progress_hook"):
                 module.set_progress_hook(self._progress)
