@@ -34,9 +34,9 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from ..model.inputs import check_inputs  # input checks of forward (kept apart from the kernels' imports)
 from .. import BACKGROUND
 from ..model.init import is_foreground, mean_shift_cm, pose_from_mode
-from ..model.inputs import check_inputs
 
 __all__ = ["FastCascade", "FastStage", "RuntimeBuildError", "forest_arrays", "block_tables", "fk_plan",
            "stage_schedule", "compose_affine", "grid_rays", "foreground_points_fast"]
