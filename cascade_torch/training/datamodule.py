@@ -163,6 +163,9 @@ class DepthDataModule:
             return
         if (self.path / MANIFEST).is_file() and self._verified():
             return
+        from ..io.atomic import clean_stale
+
+        clean_stale(self.cache_dir)  # partial folders and temporary files of killed builds (dead PIDs only)
         # One builder per dataset, also across the parallel jobs of a sweep.
         with _file_lock(self.cache_dir / f".{self.hash}.lock"):
             if (self.path / MANIFEST).is_file() and self._verified():

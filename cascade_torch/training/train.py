@@ -140,6 +140,11 @@ def train(cfg: DictConfig) -> Dict[str, Any]:
     ckpt = validate_train_config(cfg)  # fails here, naming the key, before any work
     resolved = OmegaConf.to_container(cfg, resolve=True)
     ckpt_path = _resolve_ckpt(cfg, out_dir)
+    from ..io.atomic import clean_stale
+
+    # temporary files a killed earlier process of this run left (dead PIDs only)
+    for folder in (out_dir, out_dir / "checkpoints"):
+        clean_stale(folder)
     if ckpt_path is not None and ckpt is None:
         from ..config.validate import check_trainer_checkpoint
 
