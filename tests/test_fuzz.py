@@ -2,7 +2,8 @@
 
 The short run (always) covers every mutation of `cascade_torch.testing.fuzz` once per
 seed file and a few property-based cases per reader; `pytest -m fuzz` runs many more
-(`CASCADE_FUZZ_CASES` cases per mocap seed, default 200). Seeds are small excerpts of
+(`CASCADE_FUZZ_CASES` cases per mocap seed, default 200; the variable also gives
+each property test that many fresh random examples). Seeds are small excerpts of
 the real mocap in the shared data folder when present (skipping the real-data cases
 with a reason otherwise) and small synthetic files always.
 """
@@ -37,7 +38,10 @@ from cascade_torch.testing.fuzz import (MUTATIONS, SYNTH_AMC, SYNTH_ASF, SYNTH_B
 DATA = mocap.default_data_dir()
 needs_data = pytest.mark.skipif(
     DATA is None, reason="shared mocap data not found: set CASCADE_MOCAP_DIR or provide <repo>/../shared/data")
-FUZZ_SETTINGS = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+# The normal run is deterministic (derandomize); CASCADE_FUZZ_CASES=N explores N fresh random cases per property.
+_CASES = int(os.environ.get("CASCADE_FUZZ_CASES", "0"))
+FUZZ_SETTINGS = settings(max_examples=_CASES or 25, derandomize=not _CASES, deadline=None, database=None,
+                         suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 
 def _long_run(request: pytest.FixtureRequest) -> None:

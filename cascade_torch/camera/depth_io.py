@@ -44,8 +44,10 @@ _MM_MIN = 100.0
 # A median below this many millimetres (0.5 m) is nearer than any depth camera measures: the
 # integers or floats are centimetres (a person at 2.5 m is 250), not millimetres.
 _CM_SUSPECT_MM = 500.0
-# Metres beyond which a value is damage, not depth (no depth camera reaches this far).
+# Metres beyond which a value is damage, not depth (no depth camera reaches this far), and
+# below which it is no distance at all (a denormal float, 0 after the unit conversion).
 _ABSURD_M = 1000.0
+_MIN_M = 1e-3
 
 
 
@@ -262,10 +264,11 @@ def _to_metres(a: np.ndarray, path: Path, units: str, notes: List[str]) -> np.nd
         x = x * 0.001
     elif unit == "cm":
         x = x * 0.01
-    # a reading beyond any depth camera's range (damaged data, 1e300) is no reading: never inf in float32
-    absurd = valid & (x >= _ABSURD_M)
+    # a reading beyond any depth camera's range (damaged data, 1e300, 1e-45) is no reading: never inf or 0
+    absurd = valid & ((x >= _ABSURD_M) | (x < _MIN_M))
     if absurd.any():
-        notes.append(f"{path.name}: {int(absurd.sum())} pixels farther than {_ABSURD_M:g} m treated as no measurement")
+        notes.append(f"{path.name}: {int(absurd.sum())} pixels outside [{_MIN_M:g}, {_ABSURD_M:g}] m treated as no "
+                     f"measurement")
         valid = valid & ~absurd
     out = np.where(valid, x, BACKGROUND).astype(np.float32)
     return out
