@@ -1,6 +1,6 @@
 """Corpus figures of the reliability issue: damaged inputs are refused with typed errors, never used.
 
-    python tools/fuzz_report.py [--mocap 260] [--damaged 100] [--seed 0] [--keep DIR]
+    python tools/fuzz_report.py [--mocap 260] [--damaged 100] [--seed 0] [--keep DIR] [--run RUN_DIR]
 
 Builds, in a temporary folder (or `--keep DIR`):
 
@@ -108,10 +108,16 @@ def _damage_loop(good: bytes, folder: Path, suffix: str, n: int, rng: random.Ran
     return res
 
 
-def damaged_files(folder: Path, n: int, seed: int) -> Dict[str, Any]:
-    """Detection figures for model files, checkpoints, exported files and datasets."""
+def damaged_files(folder: Path, n: int, seed: int, run: Path = None) -> Dict[str, Any]:
+    """Detection figures for model files, checkpoints, exported files and datasets.
+
+    Args:
+        run: a training run folder; its `model.safetensors` and `checkpoints/last.ckpt`
+            are damaged instead of a synthetic model and checkpoint.
+    """
     from cascade_torch.data.dataset import DatasetError, DatasetWriter, DepthDataset
     from cascade_torch.io.checkpoint import CHECKPOINT_FORMAT, CheckpointError, load_checkpoint, save_checkpoint
+    from cascade_torch.io.integrity import state_sha256
     from cascade_torch.model.cascade import CascadedPoseRegressor
     from cascade_torch.runtime.export import ExportError, export, verify_archive
     from cascade_torch.testing.fuzz import zip_record_spans
@@ -119,25 +125,32 @@ def damaged_files(folder: Path, n: int, seed: int) -> Dict[str, Any]:
 
     rng = random.Random(seed)
     out: Dict[str, Any] = {}
-    model = synthetic_model(root_stages=1, torso_stages=2, limb_stages=1, n_trees=2, max_depth=5, n_features=16,
-                            n_samples=300)
-    ref = model.tensors()
     folder.mkdir(parents=True, exist_ok=True)
     mpath = folder / "model.safetensors"
-    model.save(mpath)
+    if run is not None:
+        shutil.copy(run / "model.safetensors", mpath)
+        model = CascadedPoseRegressor.load(mpath)
+    else:
+        model = synthetic_model(root_stages=1, torso_stages=2, limb_stages=1, n_trees=2, max_depth=5, n_features=16,
+                                n_samples=300)
+        model.save(mpath)
+    ref = model.tensors()
     good = mpath.read_bytes()
     start = 8 + struct.unpack("<Q", good[:8])[0]
     same_model = lambda m: all(torch.equal(a, m.tensors()[k]) for k, a in ref.items())  # noqa: E731
     out["model_file"] = _damage_loop(good, folder / "m", ".safetensors", n, rng, [(start, len(good))],
                                      CascadedPoseRegressor.load, same_model, (CheckpointError,))
 
-    ckpt = {"format": CHECKPOINT_FORMAT, "stages_done": 1, "module": {"tensors": ref},
-            "trainer": {"history": [{"loss": 0.25}], "fit_time_s": 2.0}, "config": "seed: 0\n"}
     cpath = folder / "last.ckpt"
-    save_checkpoint(ckpt, cpath)
+    if run is not None:
+        shutil.copy(run / "checkpoints" / "last.ckpt", cpath)
+    else:
+        save_checkpoint({"format": CHECKPOINT_FORMAT, "stages_done": 1, "module": {"tensors": ref},
+                         "trainer": {"history": [{"loss": 0.25}], "fit_time_s": 2.0}, "config": "seed: 0\n"}, cpath)
     good = cpath.read_bytes()
     regions = [(a, b) for name, a, b in zip_record_spans(good) if "/data/" in name and b > a]
-    same_ckpt = lambda c: all(torch.equal(a, c["module"]["tensors"][k]) for k, a in ref.items())  # noqa: E731
+    ref_digest = state_sha256(load_checkpoint(cpath))
+    same_ckpt = lambda c: state_sha256(c) == ref_digest  # noqa: E731
     out["trainer_checkpoint"] = _damage_loop(good, folder / "c", ".ckpt", n, rng, regions, load_checkpoint,
                                              same_ckpt, (CheckpointError,))
 
@@ -243,6 +256,9 @@ def main(argv: List[str] = None) -> int:
     ap.add_argument("--cli", type=int, default=12, help="damaged model files run through each command line")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--keep", type=Path, default=None, help="folder to keep the corpus in")
+    ap.add_argument("--run", type=Path, default=None,
+                    help="a training run folder whose model.safetensors and checkpoints/last.ckpt are damaged "
+                         "(default: a small synthetic model and checkpoint)")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     root = a.keep or Path(tempfile.mkdtemp(prefix="cascade_fuzz_"))
@@ -253,7 +269,7 @@ def main(argv: List[str] = None) -> int:
           f"{m['typed_without_file_name']} errors without the file name")
     print(f"mocap.convert on them (on_error=skip): {m['convert_written']} written, {m['convert_refused']} refused, "
           f"{m['nan_poses_written']} files with NaN poses, strict JSON summary: {m['convert_summary_strict_json']}")
-    d = damaged_files(root / "damaged", a.damaged, a.seed)
+    d = damaged_files(root / "damaged", a.damaged, a.seed, a.run)
     for kind, r in d.items():
         damaged = r["detected"] + r["undetected"]
         print(f"{kind}: {r['variants']} damaged variants: {r['detected']} refused, {r['undetected']} used silently, "
