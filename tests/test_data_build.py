@@ -204,7 +204,7 @@ def test_bad_clip_stops_or_is_skipped(tmp_path):
     with pytest.raises(B.BuildClipError, match="huge.bvh"):
         B.build(_cfg(base))
     with pytest.raises(ValueError, match="no frames"):  # the only clip was skipped
-        B.build(_cfg(base + ["+data.on_error=skip"]))
+        B.build(_cfg(base + ["data.on_error=skip"]))
     with pytest.raises(B.BuildConfigError, match="on_error"):
-        B.build(_cfg(base + ["+data.on_error=maybe"]))
+        B.build(_cfg(base + ["data.on_error=maybe"]))
     assert not (tmp_path / "out").exists()

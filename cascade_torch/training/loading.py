@@ -29,7 +29,7 @@ def load_model(path: PathLike):
     if not p.is_file():
         raise FileNotFoundError(f"checkpoint {str(p)!r} does not exist")
     if p.suffix == ".ckpt" or _is_zip(p):
-        from ..config.validate import skeleton_signature
+        from ..skeleton.definition import skeleton_signature
         ckpt = load_checkpoint(p)
         if ckpt.get("skeleton") != skeleton_signature():
             raise CheckpointError(f"checkpoint {str(p)!r} was written for another skeleton")
