@@ -15,7 +15,7 @@ def main() -> None:
     """CLI entry (Hydra)."""
     import hydra
 
-    from ..config.validate import ConfigError
+    from ..config.constraints import ConfigError
     from .args import error_line, expected_errors
     from ..evaluation.metrics import summary_text
 

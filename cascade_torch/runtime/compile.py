@@ -14,9 +14,10 @@ whatever its size:
 - only the features the trees actually test are computed, all probes of a stage by
   one matmul with the camera folded into the joint transforms (for large batches one
   per limb of a fused stage, over that limb's joints only: smaller intermediates);
-- the trees of a stage are re-packed into blocks of L levels (heap-ordered, 2^L - 1
-  tests, 2^L exits): for small batches all tests of the current block of every tree
-  are evaluated at once and the exit is found by one matmul against the block's
+- the trees of a stage are re-packed into the block tables of `ops.trees` (blocks of
+  L levels, heap-ordered, 2^L - 1 tests, 2^L exits; the eager `FlatForest` uses the
+  same tables and kernels): for small batches all tests of the current block of every
+  tree are evaluated at once and the exit is found by one matmul against the block's
   path matrix plus an argmax (so depth 15 costs 3 block steps, not 15 gathers); for
   large batches the same tables are walked one level at a time (less work per frame);
 - leaf values, step size beta and the tree average are folded into one
@@ -26,7 +27,6 @@ The module is scriptable (`torch.jit.script`), needs nothing from this package o
 scripted, and accepts an optional initial pose (`q_init`, tracking mode).
 """
 
-import math
 import warnings
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
@@ -36,16 +36,27 @@ from torch import Tensor, nn
 
 from ..model.inputs import check_inputs  # input checks of forward (kept apart from the kernels' imports)
 from .. import BACKGROUND
+from ..learners.protocol import ForestTables, LinearTables, RuntimeTables
 from ..model.init import pose_from_mode
-from ..ops.foreground import foreground_points as foreground_points_fast, grid_rays, mean_shift_cm
+from ..ops.foreground import foreground_points, grid_rays, mean_shift_cm
+from ..ops.kinematics import (
+    affine_chain,
+    chain_frames_batched,
+    chain_frames_single,
+    chain_inputs,
+    frame_dofs,
+)
 from ..ops.probes import combine_probes, gather_depth, probe_offsets, project_folded, relative_depth, transform_probes
+from ..ops.trees import ForestError, TreeArrays, TreeTables, block_leaf_ids, build_tree_tables, use_block_matmul
 
 __all__ = ["FastCascade", "FastStage", "RuntimeBuildError", "forest_arrays", "block_tables", "fk_plan",
-           "stage_schedule", "compose_affine", "grid_rays", "foreground_points_fast"]
+           "check_fk_plan", "stage_schedule"]
 
 # Batches up to this size use the block-parallel forest evaluation; larger ones walk the
 # blocks level by level (fewer element operations per frame).
 DEFAULT_SMALL_BATCH = 8
+# Largest automatic block depth of a fused stage's trees (depth 15: 3 steps of 5 levels).
+RUNTIME_MAX_BLOCK_DEPTH = 5
 
 
 class RuntimeBuildError(ValueError):
@@ -53,200 +64,61 @@ class RuntimeBuildError(ValueError):
 
 
 # ---------------------------------------------------------------------------- forests
-def forest_arrays(regressor: nn.Module) -> List[Dict[str, np.ndarray]]:
-    """Per-tree node arrays of a `learners.forest.FlatForest` in scikit-learn's layout.
+def forest_arrays(regressor: nn.Module) -> ForestTables:
+    """The trees of a forest stage regressor, from its declared `runtime_tables()`.
 
-    Reads the forest's public buffers: `children_left` / `children_right` / `feature` /
-    `threshold` padded to (n_trees, max_nodes) (leaves point to themselves),
-    `node_count` (T,), `node_leaf` (T, max_nodes) (leaf id or -1) and `leaf_value`
-    (n_leaves, D) (float32 or float16).
-
-    Returns:
-        one dict per tree: `left`, `right` (n,) int64 with -1 at leaves, `feature` (n,)
-        int64, `threshold` (n,) float32 (`x <= threshold` goes left), `value` (n, D)
-        float32 (leaf rows meaningful), `scale`: the factor applied to the tree sum
-        (`tree_weight`, or 1 / n_trees: the forest averages).
+    Raises:
+        RuntimeBuildError: the regressor does not declare forest tables.
     """
-    sd = dict(regressor.state_dict())
-    need = ("children_left", "children_right", "feature", "threshold", "node_count", "node_leaf", "leaf_value")
-    missing = [k for k in need if k not in sd]
-    if missing:
-        raise RuntimeBuildError(f"{type(regressor).__name__} lacks FlatForest buffers {missing}; "
-                                f"it has {sorted(sd)}")
-    left = sd["children_left"].long().cpu().numpy()
-    right = sd["children_right"].long().cpu().numpy()
-    feat = sd["feature"].long().cpu().numpy()
-    thr = sd["threshold"].float().cpu().numpy()
-    count = sd["node_count"].long().cpu().numpy()
-    node_leaf = sd["node_leaf"].long().cpu().numpy()
-    leaf_value = sd["leaf_value"].float().cpu().numpy()
-    n_trees = left.shape[0]
-    if "tree_weight" in sd:
-        weight = sd["tree_weight"].double().reshape(-1).tolist()
-        if len(weight) != n_trees:
-            raise RuntimeBuildError(f"tree_weight has {len(weight)} entries for {n_trees} trees")
-    else:
-        weight = [1.0 / n_trees] * n_trees
-    trees = []
-    for t in range(n_trees):
-        n = int(count[t])
-        lid = node_leaf[t, :n]
-        leaf = lid >= 0
-        value = np.zeros((n, leaf_value.shape[1]), dtype=np.float32)
-        value[leaf] = leaf_value[lid[leaf]]
-        trees.append({"left": np.where(leaf, -1, left[t, :n]), "right": np.where(leaf, -1, right[t, :n]),
-                      "feature": np.where(leaf, -2, feat[t, :n]), "threshold": thr[t, :n].astype(np.float32),
-                      "value": value, "scale": float(weight[t])})
-    return trees
+    tables = _runtime_tables(regressor)
+    if not isinstance(tables, ForestTables):
+        raise RuntimeBuildError(f"{type(regressor).__name__} is not a forest (its runtime_tables() is a "
+                                f"{type(tables).__name__})")
+    return tables
 
 
-def _tree_depths(left: np.ndarray, right: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    """Depth of every node reachable from node 0 (-1 elsewhere), and the reachable mask."""
-    n = left.shape[0]
-    depth = np.full(n, -1, dtype=np.int64)
-    depth[0] = 0
-    frontier = np.array([0])
-    d = 0
-    while frontier.size:
-        inner = frontier[left[frontier] >= 0]
-        kids = np.concatenate([left[inner], right[inner]])
-        if kids.size and (depth[kids] >= 0).any():
-            raise RuntimeBuildError("tree is not a tree (a node is reached twice)")
-        d += 1
-        depth[kids] = d
-        frontier = kids
-    return depth, depth >= 0
+def _runtime_tables(regressor: nn.Module) -> RuntimeTables:
+    """`regressor.runtime_tables()` (the stage regressor protocol), or RuntimeBuildError."""
+    get = getattr(regressor, "runtime_tables", None)
+    if not callable(get):
+        raise RuntimeBuildError(f"{type(regressor).__name__} declares no runtime_tables(): the runtime packs "
+                                f"stage regressors through learners.protocol.StageRegressor")
+    tables = get()
+    if not isinstance(tables, (ForestTables, LinearTables)):
+        raise RuntimeBuildError(f"{type(regressor).__name__}.runtime_tables() returned a {type(tables).__name__}; "
+                                f"expected ForestTables or LinearTables")
+    if isinstance(tables, ForestTables) and len(tables.tree_weight) != tables.trees.n_trees:
+        raise RuntimeBuildError(f"tree_weight has {len(tables.tree_weight)} entries for {tables.trees.n_trees} trees")
+    return tables
 
 
-def block_tables(trees: Sequence[Dict[str, np.ndarray]], block_depth: Optional[int] = None) -> Dict[str, Any]:
-    """Re-pack trees into blocks of L levels for the batched traversals of `FastStage`.
-
-    Every internal node at a depth that is a multiple of L roots a block: its subtree
-    down to L levels in heap order (slot h has children 2h+1, 2h+2), S = 2^L - 1 tests
-    and S + 1 exits. A leaf met inside a block is padded with never-true tests
-    (threshold +inf) so that the path runs down its leftmost descendants to one exit.
-    State ids are block ids `< n_blocks` or leaf ids `base + k` (k: row of `values`);
-    exit `e` of state `s` is `bexit[e * n_blocks + s]`, and leaf states map to
-    themselves through exit 0, the only exit of the padded dummy row `n_blocks`.
+def block_tables(trees: TreeArrays, block_depth: Optional[int] = None) -> TreeTables:
+    """The tree tables of `ops.trees` for a (fused) stage's trees, with the runtime's block depth.
 
     Args:
-        trees: from `forest_arrays` (features already remapped if wanted).
-        block_depth: L; chosen from the maximum depth (<= 5) if None.
+        trees: per-tree arrays, features already remapped to the stage's columns.
+        block_depth: levels per block k; None: the fewest steps with k <= 5 (a 32-slot
+            block keeps the batch-1 path matrix small), depth spread evenly.
 
-    Returns:
-        dict with `L`, `n_blocks` (int), `base`, `n_steps` (blocks per path), tensors
-        `bfeat` (n_blocks + 1, S) long, `bthr` (n_blocks + 1, S) float32, `bexit`
-        ((S + 1) n_blocks + n_leaves,) long, `roots` (T,) long, `path` (S, S + 1) and
-        `path_bias` (S + 1,) float32 (score of exit e = bits @ path + bias equals L only
-        on the taken exit), `leaf_value` (n_leaves, D) float32, `leaf_tree` (n_leaves,) long.
+    Raises:
+        RuntimeBuildError: the arrays are not trees, or too large for the block layout.
     """
-    offs, L_all, R_all, F_all, TH_all, V_all, D_all = [], [], [], [], [], [], []
-    o = 0
-    max_depth = 0
-    for t in trees:
-        depth, reach = _tree_depths(t["left"], t["right"])
-        max_depth = max(max_depth, int(depth.max()))
-        offs.append(o)
-        l = np.where(t["left"] >= 0, t["left"] + o, -1)
-        r = np.where(t["right"] >= 0, t["right"] + o, -1)
-        L_all.append(l), R_all.append(r), F_all.append(t["feature"]), TH_all.append(t["threshold"])
-        V_all.append(t["value"]), D_all.append(np.where(reach, depth, -1))
-        o += t["left"].shape[0]
-    left, right = np.concatenate(L_all), np.concatenate(R_all)
-    feat, thr = np.concatenate(F_all), np.concatenate(TH_all).astype(np.float32)
-    value = np.concatenate(V_all).astype(np.float32)
-    depth = np.concatenate(D_all)
-    tree_of = np.concatenate([np.full(t["left"].shape[0], i) for i, t in enumerate(trees)])
-    roots = np.array(offs, dtype=np.int64)
-    if block_depth is None:
-        n_steps = max(1, -(-max_depth // 5)) if max_depth > 0 else 0
-        L = max(1, -(-max_depth // n_steps)) if n_steps else 1
-    else:
-        L = int(block_depth)
-        if L < 1:
-            raise RuntimeBuildError(f"block_depth must be >= 1, got {L}")
-        n_steps = -(-max_depth // L)
-    S = 2 ** L - 1
-    internal = (left >= 0) & (depth >= 0)
-    is_leaf = (left < 0) & (depth >= 0)
-    block_nodes = np.nonzero(internal & (depth % L == 0))[0]
-    leaf_nodes = np.nonzero(is_leaf)[0]
-    nb = int(block_nodes.shape[0])
-    base = (S + 1) * nb
-    node_block = np.full(left.shape[0], -1, dtype=np.int64)
-    node_block[block_nodes] = np.arange(nb)
-    node_leaf = np.full(left.shape[0], -1, dtype=np.int64)
-    node_leaf[leaf_nodes] = np.arange(leaf_nodes.shape[0])
-
-    def target(n: np.ndarray) -> np.ndarray:
-        return np.where(left[n] >= 0, node_block[n], base + node_leaf[n])
-
-    slots = np.zeros((nb, 2 * S + 1), dtype=np.int64)
-    slots[:, 0] = block_nodes
-    bfeat = np.zeros((nb + 1, S), dtype=np.int64)
-    bthr = np.full((nb + 1, S), np.inf, dtype=np.float32)
-    for h in range(S):
-        n = slots[:, h]
-        inner = left[n] >= 0
-        slots[:, 2 * h + 1] = np.where(inner, left[n], n)
-        slots[:, 2 * h + 2] = np.where(inner, right[n], n)
-        bfeat[:nb, h] = np.where(inner, feat[n], 0)
-        bthr[:nb, h] = np.where(inner, thr[n], np.inf)
-    exits = slots[:, S:]  # (nb, S + 1) nodes at relative depth L (or leaves above it)
-    if nb and (left[exits] >= 0).any():
-        bad = exits[left[exits] >= 0]
-        if not (depth[bad] % L == 0).all():
-            raise RuntimeBuildError("internal block exit is not at a block boundary")
-    bexit = np.zeros(base + leaf_nodes.shape[0], dtype=np.int64)
-    if nb:
-        bexit[:base] = target(exits).T.reshape(-1)  # [e * nb + b]
-    bexit[base:] = base + np.arange(leaf_nodes.shape[0])
-    path = np.zeros((S, S + 1), dtype=np.float32)
-    bias = np.zeros(S + 1, dtype=np.float32)
-    for e in range(S + 1):
-        h = S + e
-        while h > 0:
-            p = (h - 1) // 2
-            if h == 2 * p + 2:
-                path[p, e] = 1.0
-            else:
-                path[p, e] = -1.0
-                bias[e] += 1.0
-            h = p
-    return {
-        "L": L, "n_blocks": nb, "base": base, "n_steps": n_steps, "max_depth": max_depth,
-        "bfeat": torch.from_numpy(bfeat), "bthr": torch.from_numpy(bthr), "bexit": torch.from_numpy(bexit),
-        "roots": torch.from_numpy(target(roots)), "path": torch.from_numpy(path), "path_bias": torch.from_numpy(bias),
-        "leaf_value": torch.from_numpy(value[leaf_nodes]), "leaf_tree": torch.from_numpy(tree_of[leaf_nodes]),
-    }
+    try:
+        return build_tree_tables(trees, block_depth, RUNTIME_MAX_BLOCK_DEPTH)
+    except ForestError as e:
+        raise RuntimeBuildError(str(e)) from None
 
 
 # ---------------------------------------------------------------------------- kinematics
-def _skew(axis: int) -> np.ndarray:
-    e = np.zeros(3)
-    e[axis] = 1.0
-    return np.array([[0.0, -e[2], e[1]], [e[2], 0.0, -e[0]], [-e[1], e[0], 0.0]])
-
-
-def _public_slots(skeleton: nn.Module) -> Tuple[List[List[int]], List[List[int]]]:
-    """Euler slots (DOF index or n_dof, axis) per joint in `joint_names` order.
-
-    The skeleton may keep its slot tables in FK level order (`to_public` maps level
-    rows back to joint order); both layouts are accepted.
-    """
-    rot_dof, rot_axis = skeleton.rot_dof, skeleton.rot_axis
-    if hasattr(skeleton, "to_public"):
-        rot_dof, rot_axis = rot_dof[skeleton.to_public], rot_axis[skeleton.to_public]
-    return rot_dof.tolist(), rot_axis.tolist()
-
-
 def check_fk_plan(skeleton: nn.Module, plan: Dict[str, Any], joints: Sequence[int], tol: float = 1e-4,
                   root_transform: Optional[np.ndarray] = None) -> None:
     """Compare the plan's world frames with `skeleton.frames` on random poses and bodies.
 
+    Both come from the skeleton's one `flat_tree()`; this guards the float32 constants
+    and the node bookkeeping of `fk_plan`.
+
     Raises:
-        RuntimeBuildError: if any frame differs by more than `tol` (a skeleton whose
-        internal tables this builder misreads).
+        RuntimeBuildError: if any frame differs by more than `tol`.
     """
     g = torch.Generator().manual_seed(0)
     B = 4
@@ -255,12 +127,9 @@ def check_fk_plan(skeleton: nn.Module, plan: Dict[str, Any], joints: Sequence[in
     bones = skeleton.default_bones().double() * (1.0 + 0.1 * torch.rand(B, len(skeleton.bone_names), generator=g,
                                                                           dtype=torch.float64))
     R, p = skeleton.frames(q, bones)
-    n = plan["n_nodes"]
-    ang = q[:, plan["node_dof"]]
-    z = torch.cat([torch.sin(ang), torch.cos(ang), q, bones], 1)
-    T = (plan["am"].double() + z @ plan["bigm"].double()).view(B, n, 4, 4)
-    for k in range(plan["n_steps"]):
-        T = T[:, plan["anc"][k]] @ T
+    z = chain_inputs(q, bones, plan["node_dof"])
+    T = chain_frames_batched(z, plan["am_col12"].double(), plan["bigm_t12"].double(), list(plan["anc"]),
+                             plan["n_nodes"])  # (n, 3, 4, B)
     M = torch.eye(4, dtype=torch.float64) if root_transform is None else torch.as_tensor(root_transform).double()
     scale = float(M.abs().max())
     for j in joints:
@@ -268,7 +137,7 @@ def check_fk_plan(skeleton: nn.Module, plan: Dict[str, Any], joints: Sequence[in
         want = torch.cat([R[:, int(j)], p[:, int(j)].unsqueeze(-1)], -1)  # (B, 3, 4)
         want = (M[:3] @ torch.cat([want, torch.tensor([[[0.0, 0.0, 0.0, 1.0]]], dtype=torch.float64).expand(B, 1, 4)],
                                   1))
-        err = float((T[:, nd, :3, :] - want).abs().max()) / scale
+        err = float((T[nd].permute(2, 0, 1) - want).abs().max()) / scale
         if not err <= tol:
             raise RuntimeBuildError(f"fast FK disagrees with Skeleton.frames for joint {skeleton.joint_names[int(j)]!r} "
                                     f"by {err:.3g} (tolerance {tol})")
@@ -276,136 +145,40 @@ def check_fk_plan(skeleton: nn.Module, plan: Dict[str, Any], joints: Sequence[in
 
 def fk_plan(skeleton: nn.Module, joints: Sequence[int], root_transform: Optional[np.ndarray] = None
             ) -> Dict[str, Any]:
-    """An expanded-chain FK program for `joints` and their ancestors.
+    """The skeleton's `ops.kinematics.affine_chain` for `joints`, in the runtime's float32
+    layouts.
 
-    Node 0 is a super-root (identity); with `root_transform` (4, 4) node 1 holds that
-    fixed transform (e.g. the camera matrix, so that world frames come out already
-    projected) and the body hangs below it. Every used Euler slot of a joint is one node
-    (a joint without DOF gets one fixed node), the first node of a joint carrying its
-    bone offset (and, for the root, the root translation). A node's local transform
-    is `am + [sin(q[dof]), cos(q[dof]), q, bones] @ bigm` (Rodrigues:
-    `R(t) = I + K^2 + sin t K - cos t K^2`), and world transforms follow from
-    `n_steps` pointer-doubling products `T = T[anc_k] @ T`.
+    Args:
+        skeleton: anything with `flat_tree()` (a `Skeleton`).
+        joints: public joints whose world frames are wanted.
+        root_transform: optional (4, 4) transform above the root (the camera matrix).
 
     Returns:
         dict: `node_dof` (n,) long, `am` (16 n,), `bigm` (2 n + n_dof + n_bones, 16 n) float32
         (`am_col`: the same as a column; `am_col12` (12 n, 1), `bigm_t12` (12 n, rows of bigm):
         the top three rows of every transform, transposed), `anc` (n_steps, n) long,
-        `joint_node` {joint: node of its world frame}, `n_nodes`.
+        `joint_node` {joint: node of its world frame}, `n_nodes`, `n_steps`.
     """
-    parents = skeleton.parents.tolist()
-    rot_dof, rot_axis = _public_slots(skeleton)
-    n_dof = len(skeleton.dof_names)
-    offset_w = skeleton.offset_w.double().numpy()  # (n_bones, 3 J)
-    n_bones = offset_w.shape[0]
-    need = set()
-    for j in joints:
-        a = int(j)
-        while a >= 0 and a not in need:
-            need.add(a)
-            a = parents[a]
-    # parents before children: sort by depth, then index
-    depth = {}
-    for j in range(len(parents)):
-        d, a = 0, parents[j]
-        while a >= 0:
-            d, a = d + 1, parents[a]
-        depth[j] = d
-    order = sorted(need, key=lambda j: (depth[j], j))
-    node_joint, node_dof, node_axis, node_parent, node_first = [-1], [0], [-1], [0], [False]
-    top = 0
-    if root_transform is not None:
-        node_joint.append(-1), node_dof.append(0), node_axis.append(-1), node_parent.append(0)
-        node_first.append(False)
-        top = 1
-    joint_node: Dict[int, int] = {}
-    for j in order:
-        par_node = top if parents[j] < 0 else joint_node[parents[j]]
-        slots = [(rot_dof[j][s], rot_axis[j][s]) for s in range(3) if rot_dof[j][s] < n_dof]
-        if not slots:
-            slots = [(-1, -1)]
-        for s, (d, ax) in enumerate(slots):
-            node_joint.append(j)
-            node_dof.append(max(d, 0))
-            node_axis.append(ax)
-            node_parent.append(par_node)
-            node_first.append(s == 0)
-            par_node = len(node_joint) - 1
-        joint_node[j] = par_node
-    n = len(node_joint)
-    am = np.zeros((n, 4, 4))
-    # rows: sin (n), cos (n), every q entry (n_dof; only the root translation is used), bones
-    bigm = np.zeros((2 * n + n_dof + n_bones, n, 4, 4))
-    for i in range(n):
-        am[i, 3, 3] = 1.0
-        ax = node_axis[i]
-        if ax < 0:
-            am[i, :3, :3] = np.eye(3)
-        else:
-            K = _skew(ax)
-            K2 = K @ K
-            am[i, :3, :3] = np.eye(3) + K2
-            bigm[i, i, :3, :3] = K
-            bigm[n + i, i, :3, :3] = -K2
-        j = node_joint[i]
-        if j >= 0 and node_first[i]:
-            for r in range(3):
-                bigm[2 * n + n_dof:, i, r, 3] = offset_w[:, 3 * j + r]
-            if parents[j] < 0:
-                for r in range(3):
-                    bigm[2 * n + r, i, r, 3] = 1.0
-    if root_transform is not None:
-        am[1] = np.asarray(root_transform, dtype=np.float64)
-    # pointer doubling: after k steps node i holds the product of its 2^k nearest path nodes
-    node_depth = [0] * n
-    for i in range(1, n):
-        node_depth[i] = node_depth[node_parent[i]] + 1
-    max_depth = max(node_depth)
-    n_steps = int(math.ceil(math.log2(max_depth))) if max_depth > 1 else 0
-    anc = []
-    a = list(node_parent)
-    for _ in range(n_steps):
-        anc.append(list(a))
-        a = [a[a[i]] for i in range(n)]
+    ch = affine_chain(skeleton.flat_tree(), joints,
+                      None if root_transform is None else torch.as_tensor(root_transform, dtype=torch.float64))
+    am = ch.am_row.float()
     return {
-        "node_dof": torch.tensor(node_dof, dtype=torch.long),
-        "am": torch.from_numpy(am.reshape(-1)).float(),
-        "bigm": torch.from_numpy(bigm.reshape(2 * n + n_dof + n_bones, n * 16)).float(),
-        "am_col": torch.from_numpy(am.reshape(n * 16, 1)).float(),
-        # the affine rows only (the last row of every transform is 0 0 0 1), node-major
-        "am_col12": torch.from_numpy(am[:, :3].reshape(n * 12, 1)).float(),
-        "bigm_t12": torch.from_numpy(np.ascontiguousarray(bigm[:, :, :3].reshape(-1, n * 12).T)).float(),
-        "anc": torch.tensor(anc, dtype=torch.long).reshape(n_steps, n),
-        "joint_node": joint_node, "n_nodes": n, "n_steps": n_steps,
+        "node_dof": ch.node_dof,
+        "am": am.reshape(-1),
+        "bigm": ch.bigm.float(),
+        "am_col": am.reshape(-1, 1),
+        "am_col12": ch.am12.float(),
+        "bigm_t12": ch.bigm_t12.float(),
+        "anc": ch.anc,
+        "joint_node": {j: nd for j, nd in enumerate(ch.joint_node.tolist()) if nd >= 0},
+        "n_nodes": ch.n_nodes, "n_steps": ch.n_steps,
     }
-
-
-def compose_affine(A: Tensor, C: Tensor) -> Tensor:
-    """Products `A[i] @ C[i]` of affine transforms stored batch-innermost.
-
-    Args:
-        A, C: (n, 3, 4, B) the top three rows of 4x4 transforms whose last row is 0 0 0 1.
-
-    Returns:
-        (n, 3, 4, B): three broadcast multiply-adds (no 4x4x4 product is materialised).
-    """
-    out = A[:, :, 0:1] * C[:, 0:1]
-    out.addcmul_(A[:, :, 1:2], C[:, 1:2]).addcmul_(A[:, :, 2:3], C[:, 2:3])
-    out[:, :, 3].add_(A[:, :, 3])
-    return out
 
 
 # ---------------------------------------------------------------------------- schedule
 def _stage_reads(skeleton: nn.Module, anchors: Sequence[int]) -> set:
     """DOF whose values change the world frames of `anchors`."""
-    anc = skeleton.ancestor
-    rot_dof, _ = _public_slots(skeleton)
-    n_dof = len(skeleton.dof_names)
-    out = set()
-    for a in anchors:
-        out |= set(torch.nonzero(anc[int(a)] > 0).flatten().tolist())
-        out |= {int(d) for d in rot_dof[int(a)] if int(d) < n_dof}
-    return out
+    return set(frame_dofs(skeleton.flat_tree(), anchors))
 
 
 def stage_schedule(skeleton: nn.Module, stages: Sequence[Tuple[set, set]]) -> List[List[int]]:
@@ -457,11 +230,8 @@ class FastStage(nn.Module):
     width: int
     n_trees: int
     n_out: int
-    S: int
-    L: int
-    n_blocks: int
-    base: int
-    n_blocks_path: int
+    block_depth: int
+    n_block_steps: int
     small_batch: int
     n_probes: int
     n_feat: int
@@ -530,42 +300,25 @@ class FastStage(nn.Module):
         # forest tables (kind 0) / linear weights (kind 1); empty where unused
         self.n_trees = 0
         self.n_out = 0
-        self.S = 1
-        self.L = 1
-        self.n_blocks = 0
-        self.base = 0
-        self.n_blocks_path = 0
-        for k, dt in (("bfeat", torch.long), ("bthr", torch.float32), ("bexit", torch.long), ("roots", torch.long),
-                      ("f0", torch.long), ("t0", torch.float32), ("f0_ts", torch.long), ("t0_ts", torch.float32),
-                      ("path", torch.float32), ("path_t", torch.float32),
-                      ("path_bias", torch.float32), ("leaf_value", torch.float32), ("out_map", torch.float32),
+        self.block_depth = 1
+        self.n_block_steps = 0
+        for k, dt in (("blk_feature", torch.int32), ("blk_threshold", torch.float32), ("blk_exit", torch.int32),
+                      ("root_row", torch.long), ("root_feature", torch.int32), ("root_threshold", torch.float32),
+                      ("score", torch.float32), ("leaf_value", torch.float32), ("out_map", torch.float32),
                       ("lin_w_x", torch.float32), ("lin_b", torch.float32), ("lin_dofs", torch.long),
                       ("lin_beta", torch.float32)):
             self.register_buffer(k, torch.zeros(0, dtype=dt))
 
     @torch.jit.unused
-    def set_forest(self, tables: Dict[str, Any], out_map: Tensor) -> None:
-        """Install block tables and the (trees * D, 38) output map."""
-        self.n_trees = int(tables["roots"].shape[0])
-        self.L = int(tables["L"])
-        self.S = 2 ** self.L - 1
-        self.n_blocks = int(tables["n_blocks"])
-        self.base = int(tables["base"])
-        self.n_blocks_path = int(tables["n_steps"])
-        self.n_out = int(tables["leaf_value"].shape[1])
-        self.bfeat = tables["bfeat"]
-        self.bthr = tables["bthr"]
-        self.bexit = tables["bexit"]
-        self.roots = tables["roots"]
-        r0 = tables["roots"].clamp(max=self.n_blocks)
-        self.f0 = tables["bfeat"][r0].reshape(-1).contiguous()
-        self.t0 = tables["bthr"][r0].reshape(-1, 1).contiguous()
-        self.f0_ts = tables["bfeat"][r0].contiguous()
-        self.t0_ts = tables["bthr"][r0].contiguous()
-        self.path = tables["path"]
-        self.path_t = tables["path"].t().contiguous()
-        self.path_bias = tables["path_bias"]
-        self.leaf_value = tables["leaf_value"]
+    def set_forest(self, tables: TreeTables, out_map: Tensor) -> None:
+        """Install the tree tables (`ops.trees`) and the (trees * D, 38) output map."""
+        self.n_trees = tables.n_trees
+        self.block_depth = int(tables.block_depth)
+        self.n_block_steps = int(tables.n_steps)
+        self.n_out = int(tables.leaf_value.shape[1])
+        for k, v in tables.block_tensors().items():
+            setattr(self, k, v)
+        self.leaf_value = torch.from_numpy(tables.leaf_value).float().contiguous()
         self.out_map = out_map.float().contiguous()
 
     @torch.jit.unused
@@ -581,21 +334,11 @@ class FastStage(nn.Module):
         Returns:
             (n_nodes, 4, 4, 1) for one frame, (n_nodes, 3, 4, B) (affine rows) for more.
         """
-        B = q.shape[0]
-        ang = q.index_select(1, self.node_dof)
-        z = torch.cat([torch.sin(ang), torch.cos(ang), q, zb], 1)
-        if B == 1:
-            # one frame: a row-vector product for the local transforms (short, wide matmuls
-            # are the fast ones) and a bmm of n 4x4 products per doubling step
-            T1 = torch.addmm(self.am_pad_row if padded else self.am_row, z, self.bigm)
-            T3 = T1.view(self.n_nodes, 4, 4)
-            for k in range(self.n_steps):
-                T3 = torch.bmm(T3.index_select(0, self.anc[k]), T3)
+        z = chain_inputs(q, zb, self.node_dof)
+        if q.shape[0] == 1:
+            T3 = chain_frames_single(z, self.am_pad_row if padded else self.am_row, self.bigm, self.anc, self.n_nodes)
             return T3.view(self.n_nodes, 4, 4, 1)
-        T = torch.addmm(self.am12, self.bigm_t12, z.t()).view(self.n_nodes, 3, 4, B)
-        for k in range(self.n_steps):
-            T = compose_affine(T.index_select(0, self.anc[k]), T)
-        return T
+        return chain_frames_batched(z, self.am12, self.bigm_t12, self.anc, self.n_nodes)
 
     def probe(self, T: Tensor, depth_flat: Tensor, padded: bool) -> Tensor:
         """(B, U) depth differences of the used features (a transposed view), from T.
@@ -648,63 +391,21 @@ class FastStage(nn.Module):
         B = q.shape[0]
         return self.probe(self.frames(q, zb, False), depth.reshape(B, -1), False)
 
-    def _leaves_blocks(self, X: Tensor) -> Tensor:
-        """Leaf state (B * T,) by evaluating each tree's current block at once (small batches)."""
-        B = X.shape[0]
-        T = self.n_trees
-        S = self.S
-        if B == 1:
-            # X (1, U): flat feature index = column; every state is (T,) and every matrix 2-D
-            x = torch.take(X, self.f0_ts)
-            ex = torch.addmm(self.path_bias, (x > self.t0_ts).to(X.dtype), self.path).argmax(1)
-            ids = torch.take(self.bexit, torch.add(self.roots, ex, alpha=self.n_blocks))
-            for _ in range(self.n_blocks_path - 1):
-                r = ids.clamp(max=self.n_blocks)
-                bits = (torch.take(X, self.bfeat.index_select(0, r)) > self.bthr.index_select(0, r)).to(X.dtype)
-                ex = torch.addmm(self.path_bias, bits, self.path).argmax(1)
-                ids = torch.take(self.bexit, torch.add(ids, ex, alpha=self.n_blocks))
-            return ids
-        x = X.index_select(1, self.f0).view(B, T, S)
-        ex = torch.matmul((x > self.t0.view(T, S)).to(X.dtype), self.path).add_(self.path_bias).argmax(-1)
-        ids = torch.take(self.bexit, torch.add(self.roots, ex, alpha=self.n_blocks)).view(B * T)
-        for _ in range(self.n_blocks_path - 1):
-            r = ids.clamp(max=self.n_blocks)
-            x = X.gather(1, self.bfeat.index_select(0, r).view(B, T * S)).view(B * T, S)
-            bits = (x > self.bthr.index_select(0, r)).to(X.dtype)
-            ex = torch.addmm(self.path_bias, bits, self.path).argmax(1)
-            ids = torch.take(self.bexit, torch.add(ids, ex, alpha=self.n_blocks))
-        return ids
-
-    def _leaves_walk(self, X: Tensor) -> Tensor:
-        """Leaf state (B * T,) by walking the blocks one level at a time (large batches)."""
-        B = X.shape[0]
-        T = self.n_trees
-        S = self.S
-        ids = self.roots.expand(B, T)
-        for _ in range(self.n_blocks_path):
-            # 1-based heap index h1 (children 2 h1 and 2 h1 + 1): one op per level to descend
-            r1 = ids.clamp(max=self.n_blocks) * S - 1
-            h1 = torch.ones_like(r1)
-            for _l in range(self.L):
-                n = r1 + h1
-                go = X.gather(1, torch.take(self.bfeat, n)) > torch.take(self.bthr, n)
-                h1 = torch.add(go, h1, alpha=2)
-            ids = torch.take(self.bexit, torch.add(ids, h1 - (S + 1), alpha=self.n_blocks))
-        return ids.reshape(B * T)
-
     def leaves(self, X: Tensor) -> Tensor:
-        """(B * T,) leaf state of every tree (sample-major) for features X (B, U)."""
-        B = X.shape[0]
-        if self.n_blocks_path == 0:
-            return self.roots.repeat(B)
-        if B <= self.small_batch:
-            return self._leaves_blocks(X)
-        return self._leaves_walk(X)
+        """(B * T,) leaf id of every tree (sample-major) for features X (B, U).
+
+        Batches up to `small_batch` test every node of a block at once, larger ones walk
+        the blocks level by level (`ops.trees`; both give the same ids).
+        """
+        return block_leaf_ids(X, self.blk_feature, self.blk_threshold, self.blk_exit, self.root_row,
+                              self.root_feature, self.root_threshold, self.score, self.block_depth,
+                              self.n_block_steps,
+                              use_block_matmul(X.shape[0] * self.n_trees, self.small_batch * self.n_trees))
 
     def update(self, q: Tensor, ids: Tensor) -> Tensor:
         """q + sum over trees of beta / T * leaf value, mapped onto the stage's DOF."""
         B = q.shape[0]
-        vals = self.leaf_value.index_select(0, ids - self.base).view(B, self.n_trees * self.n_out)
+        vals = self.leaf_value.index_select(0, ids).view(B, self.n_trees * self.n_out)
         return torch.addmm(q, vals, self.out_map)
 
     def forward(self, q: Tensor, zb: Tensor, depth_flat: Tensor, padded: bool) -> Tensor:
@@ -822,21 +523,19 @@ class FastCascade(nn.Module):
         stages = list(model.stages)
         info = []
         for st in stages:
-            reg = st.regressor
-            kind = type(reg).__name__
-            if kind == "LinearStageRegressor":
+            tables = _runtime_tables(st.regressor)
+            if isinstance(tables, LinearTables):
                 used = torch.arange(st.joint_a.shape[0])
                 trees = None
             else:
-                trees = forest_arrays(reg)
-                used = torch.from_numpy(np.unique(np.concatenate(
-                    [t["feature"][t["left"] >= 0] for t in trees] + [np.zeros(0, dtype=np.int64)])))
+                trees = tables
+                used = torch.from_numpy(trees.trees.used_features())
             anchors = sorted(set(st.joint_a[used].tolist()) | set(st.joint_b[used].tolist()))
             reads = _stage_reads(skel, anchors)
             writes = set(st.dofs.tolist())
             mode = (int(st.feature_mode), float(st.feature_clip))
-            info.append({"stage": st, "trees": trees, "used": used, "anchors": anchors, "reads": reads,
-                         "writes": writes, "linear": trees is None, "mode": mode})
+            info.append({"stage": st, "trees": trees, "tables": tables, "used": used, "anchors": anchors,
+                         "reads": reads, "writes": writes, "linear": trees is None, "mode": mode})
         if fuse:
             levels = stage_schedule(skel, [(i["reads"], i["writes"]) for i in info])
             groups: List[List[int]] = []
@@ -910,28 +609,35 @@ class FastCascade(nn.Module):
         stage = FastStage(1 if linear else 0, fk, fk_pad, probe_rows, A.reshape(4 * na, 2 * U), self.height,
                           self.width, small_batch, mode, clip, groups)
         if linear:
-            st = parts[0]["stage"]
-            stage.set_linear(st.regressor.weight, st.regressor.bias, st.dofs, st.beta)
+            st, lin = parts[0]["stage"], parts[0]["tables"]
+            if float(lin.clip) != 10.0:
+                raise RuntimeBuildError(f"linear stage regressors must clamp features to +-10, got clip={lin.clip}")
+            stage.set_linear(lin.weight, lin.bias, st.dofs, st.beta)
             return stage
-        trees_all = []
-        d_max = max(int(p["trees"][0]["value"].shape[1]) for p in parts)
-        n_trees_all = sum(len(p["trees"]) for p in parts)
+        trees_all = TreeArrays([], [], [], [], [])
+        d_max = max(p["trees"].out_dim for p in parts)
+        n_trees_all = sum(p["trees"].trees.n_trees for p in parts)
         out_map = torch.zeros(n_trees_all * d_max, self.n_dof, dtype=torch.float64)
         t_index = 0
         for p, fb in zip(parts, feat_base):
-            st = p["stage"]
+            st, ft = p["stage"], p["trees"]
             remap = np.zeros(int(st.joint_a.shape[0]), dtype=np.int64)
             remap[p["used"].numpy()] = np.arange(int(p["used"].numel())) + fb
             beta = float(st.beta)
             dofs = st.dofs.tolist()
-            for t in p["trees"]:
-                f = np.where(t["left"] >= 0, remap[np.clip(t["feature"], 0, None)], 0)
-                v = t["value"]
+            tr = ft.trees
+            for i in range(tr.n_trees):
+                left = tr.left[i]
+                v = tr.value[i].astype(np.float32)
                 if v.shape[1] < d_max:
                     v = np.concatenate([v, np.zeros((v.shape[0], d_max - v.shape[1]), np.float32)], 1)
-                trees_all.append(dict(t, feature=f, value=v))
+                trees_all.left.append(left)
+                trees_all.right.append(tr.right[i])
+                trees_all.feature.append(np.where(left >= 0, remap[np.clip(tr.feature[i], 0, None)], -2))
+                trees_all.threshold.append(tr.threshold[i].astype(np.float32))
+                trees_all.value.append(v)
                 for c, dof in enumerate(dofs):
-                    out_map[t_index * d_max + c, dof] = beta * t["scale"]
+                    out_map[t_index * d_max + c, dof] = beta * ft.tree_weight[i]
                 t_index += 1
         tables = block_tables(trees_all, block_depth)
         # rows of leaf values are per leaf; the output map is per (tree, column): gather
@@ -943,7 +649,7 @@ class FastCascade(nn.Module):
     @torch.jit.export
     def initial_pose(self, depth: Tensor) -> Tuple[Tensor, Tensor]:
         """Mean-shift A-pose q0 (B, 38) and valid (B,) bool (False: no foreground)."""
-        pts4, cnt = foreground_points_fast(depth, self.init_rays, self.init_stride, self.init_points)
+        pts4, cnt = foreground_points(depth, self.init_rays, self.init_stride, self.init_points)
         mode = mean_shift_cm(pts4, self.init_bandwidth, self.init_iters)
         return pose_from_mode(mode, cnt, self.a_pose, self.root_offset, self.default_root)
 
@@ -952,16 +658,11 @@ class FastCascade(nn.Module):
         """Joint positions (B, J, 3) of poses q (B, 38) for `bones` (default body if None)."""
         B = q.shape[0]
         zb = self._bones(bones, B)
-        ang = q.index_select(1, self.fk_node_dof)
-        z = torch.cat([torch.sin(ang), torch.cos(ang), q, zb], 1)
+        z = chain_inputs(q, zb, self.fk_node_dof)
         if B == 1:
-            T3 = torch.addmm(self.fk_am_row, z, self.fk_bigm).view(self.fk_nodes, 4, 4)
-            for k in range(self.fk_steps):
-                T3 = torch.bmm(T3.index_select(0, self.fk_anc[k]), T3)
+            T3 = chain_frames_single(z, self.fk_am_row, self.fk_bigm, self.fk_anc, self.fk_nodes)
             return torch.take(T3, self.fk_joint_rows.view(1, self.n_joints, 3))
-        T = torch.addmm(self.fk_am12, self.fk_bigm_t12, z.t()).view(self.fk_nodes, 3, 4, B)
-        for k in range(self.fk_steps):
-            T = compose_affine(T.index_select(0, self.fk_anc[k]), T)
+        T = chain_frames_batched(z, self.fk_am12, self.fk_bigm_t12, self.fk_anc, self.fk_nodes)
         return T.view(self.fk_nodes * 12, B).index_select(0, self.fk_joint_rows12).t().reshape(B, self.n_joints, 3)
 
     def _bones(self, bones: Optional[Tensor], B: int) -> Tensor:
