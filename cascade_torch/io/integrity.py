@@ -111,10 +111,11 @@ def _archive_records(z: zipfile.ZipFile) -> Iterable[Tuple[str, bytes]]:
     for info in sorted(z.infolist(), key=lambda i: i.filename):
         # drop the archive's own top folder: it follows the file name, not the content
         name = info.filename.split("/", 1)[-1]
+        data = z.read(info)  # zipfile checks each record's CRC-32 here, the skipped ones too
         # the digest's own record cannot cover itself; the serialization id is random per save
         if name == "extra/" + INTEGRITY_RECORD or name.endswith("serialization_id"):
             continue
-        yield name, z.read(info)  # zipfile also checks each record's CRC-32 here
+        yield name, data
 
 
 def archive_sha256(source: Any) -> str:
