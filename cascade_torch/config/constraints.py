@@ -364,6 +364,8 @@ DATA: Dict[str, Constraint] = {
     "placement.lateral": (Real(0.0, 1.0, unit=" (a fraction)"),),
     "placement.margin_px": (Real(0.0, 100.0, "left", unit=" pixels"),),
     "protocol": (Options(PROTOCOLS), None),
+    "on_error": (Options(("stop", "skip")),),
+    "verify": (Options(("none", "quick", "full")),),
 }
 """`data` (conf/data/*.yaml), read by `data.build` and checked by `train` / `evaluate`."""
 

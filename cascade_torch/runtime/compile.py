@@ -34,6 +34,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from ..model.inputs import check_inputs  # input checks of forward (kept apart from the kernels' imports)
 from .. import BACKGROUND
 from ..learners.protocol import ForestTables, LinearTables, RuntimeTables
 from ..model.init import pose_from_mode
@@ -713,6 +714,7 @@ class FastCascade(nn.Module):
         Returns:
             q: (B, 38). joints: (B, J, 3) metres, camera frame.
         """
+        check_inputs(depth, bones, q_init, self.n_bones, self.n_dof)
         depth = self.fit_input(depth)
         B = depth.shape[0]
         zb = self._bones(bones, B)

@@ -158,6 +158,11 @@ def train(cfg: DictConfig) -> Dict[str, Any]:
     ckpt = validate_train_config(cfg)  # fails here, naming the key, before any work
     resolved = OmegaConf.to_container(cfg, resolve=True)
     ckpt_path = _resolve_ckpt(cfg, out_dir)
+    from ..io.atomic import clean_stale
+
+    # temporary files a killed earlier process of this run left (dead PIDs only)
+    for folder in (out_dir, out_dir / "checkpoints"):
+        clean_stale(folder)
     if ckpt_path is not None and ckpt is None:
         from ..config.validate import check_trainer_checkpoint
 
@@ -220,8 +225,10 @@ def _fit_and_test(cfg: DictConfig, ckpt_path: Optional[Path], out_dir: Path, t_s
         "protocol": datamodule.protocol,
         "test": test, "val": val,
         "accuracy_curve": primary.get("accuracy_curve"),
+        # both over the whole run: the stages fitted by earlier (killed) processes count in both
         "train_time_s": trainer.fit_time_s,
-        "total_time_s": time.perf_counter() - t_start,
+        "total_time_s": time.perf_counter() - t_start + trainer.resumed_fit_time_s,
+        "this_process_time_s": time.perf_counter() - t_start,
         "dataset": datamodule.describe(),
         "history": trainer.history,
         "overrides": _task_overrides(),

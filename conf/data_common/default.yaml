@@ -37,3 +37,8 @@ placement:
   margin_px: 2                  # free pixels at the image border
 # Kinect v2 sensor noise (cascade_torch.render.noise.KinectNoise keyword arguments), or null for exact depth.
 noise: null
+# A clip that cannot be read (or gives non-finite poses): stop the build naming it, or skip it.
+on_error: stop
+# Checksums of a cached dataset compared when a run opens it: full (every byte, once per run),
+# quick (sizes and sampled blocks) or none. A damaged cache is rebuilt; a damaged data.path refused.
+verify: full
