@@ -44,11 +44,6 @@ FUZZ_SETTINGS = settings(max_examples=_CASES or 25, derandomize=not _CASES, dead
                          suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 
-def _long_run(request: pytest.FixtureRequest) -> None:
-    if "fuzz" not in (request.config.getoption("markexpr") or ""):
-        pytest.skip("the long fuzz run: select it with pytest -m fuzz")
-
-
 def _synthetic_seeds() -> list:
     return mocap_seeds(None)
 
@@ -85,8 +80,8 @@ def test_real_mocap_mutations(tmp_path: Path) -> None:
 
 
 @pytest.mark.fuzz
-def test_long_mocap_fuzz(tmp_path: Path, request: pytest.FixtureRequest) -> None:
-    _long_run(request)
+def test_long_mocap_fuzz(tmp_path: Path) -> None:
+    # deselected by default (pyproject: -m "not fuzz"); `pytest -m fuzz` runs it
     n = int(os.environ.get("CASCADE_FUZZ_CASES", "200"))
     seeds = mocap_seeds(DATA) + (_synthetic_seeds() if DATA is not None else [])
     rng = random.Random(12345)

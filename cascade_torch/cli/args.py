@@ -1,5 +1,8 @@
-"""One argument layer for the `key=value` command lines (export, infer, bench)."""
+"""One argument layer for the command lines: `key=value` parsing (export, infer, bench) and
+the one way every command turns an expected failure into an `error:` line and exit 2."""
 
+import logging
+import sys
 from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple
 
 
@@ -87,3 +90,25 @@ def error_line(exc: BaseException) -> str:
     if isinstance(exc, OSError) and not isinstance(exc, FileNotFoundError) and exc.filename:
         text = f"{exc.filename}: {exc.strerror or text}"
     return f"error: {text}"
+
+
+def run_job(job: Callable[[Any], Any], cfg: Any, log: logging.Logger) -> Any:
+    """Run a Hydra command's job; an expected failure becomes one `error:` line on stderr and exit 2.
+
+    Args:
+        job: the command's function (`train`, `evaluate`), called with `cfg`.
+        cfg: the composed config.
+        log: the command's logger (the message also goes to the run's log file).
+    """
+    from ..config.constraints import ConfigError
+
+    try:
+        return job(cfg)
+    except ConfigError as e:
+        log.error("bad config: %s", e)
+        print(f"error: bad config value: {e}", file=sys.stderr)
+        sys.exit(2)
+    except expected_errors() as e:  # a damaged or unreadable file met after the config checks
+        log.error("%s", e)
+        print(error_line(e), file=sys.stderr)
+        sys.exit(2)

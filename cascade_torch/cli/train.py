@@ -1,15 +1,17 @@
 """The `python -m cascade_torch.train` command line."""
 
 import logging
-import sys
 from typing import Any, Mapping, Optional
 
 from omegaconf import DictConfig
 
 from ..config import CONF_DIR
 from ..training.train import train
+from .args import run_job
 
 log = logging.getLogger("cascade_torch.train")
+
+
 def _summary(result: Mapping[str, Any]) -> str:
     f = result.get("files", {})
     return "\n".join([
@@ -32,21 +34,9 @@ def main() -> None:
     """CLI entry (Hydra)."""
     import hydra
 
-    from ..config.constraints import ConfigError
-    from .args import error_line, expected_errors
-
     @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="train")
     def _run(cfg: DictConfig) -> Optional[float]:
-        try:
-            result = train(cfg)
-        except ConfigError as e:
-            log.error("bad config: %s", e)
-            print(f"error: bad config value: {e}", file=sys.stderr)
-            sys.exit(2)
-        except expected_errors() as e:  # a damaged or unreadable file met after the config checks
-            log.error("%s", e)
-            print(error_line(e), file=sys.stderr)
-            sys.exit(2)
+        result = run_job(train, cfg, log)
         if result.get("status") == "finished":
             print(_summary(result), flush=True)
         # The value a sweeper (e.g. Optuna) would minimise.

@@ -146,4 +146,3 @@ def stage_regressor_class(kind: str) -> Type[Any]:
 def stage_regressor_kinds() -> Tuple[str, ...]:
     """Names of the registered stage regressor classes."""
     return tuple(_KINDS)
-
