@@ -50,7 +50,6 @@ _ABSURD_M = 1000.0
 _MIN_M = 1e-3
 
 
-
 class DepthFileError(ValueError):
     """A depth file that cannot be used; the message names the file and what was expected."""
 

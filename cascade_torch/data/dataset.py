@@ -69,7 +69,6 @@ PROTOCOLS = ("clip", "random_frame")
 MAX_MM = 65535
 
 
-
 class DatasetError(ValueError):
     """A folder is not a complete, readable dataset of this format (the message says why)."""
 

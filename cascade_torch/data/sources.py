@@ -30,7 +30,6 @@ __all__ = [
 ]
 
 
-
 def shared_data_dir() -> Path:
     """The shared real mocap folder: `$CASCADE_MOCAP_DIR`, else `<repo>/../shared/data`.
 
@@ -133,7 +132,6 @@ class MocapFolderSource(ClipSource):
         _require_finite(path, q, bones)
         return Clip(id=self._ids[k], q=q, fps=self.fps, bones=bones, floor_y=None,
                     meta={"source": str(path)})
-
 
     def _load_converted(self, k: int, path: Path) -> Clip:
         try:

@@ -86,4 +86,6 @@ def load_checkpoint(path: PathLike) -> Dict[str, Any]:
             raise CheckpointError(f"checkpoint {str(path)!r} is damaged: content checksum mismatch (sha256 "
                                   f"{got[:16]}..., expected {str(want)[:16]}... as written)")
     return ckpt
+
+
 """Value of the "format" key of every trainer checkpoint (`last.ckpt`)."""

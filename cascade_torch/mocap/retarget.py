@@ -231,7 +231,6 @@ def estimate_bones(sk: Skeleton, S: np.ndarray, joint_map: JointMap) -> np.ndarr
         d = [x for x in (dist("l" + a, "l" + b), dist("r" + a, "r" + b)) if np.isfinite(x)]
         return float(np.mean(d)) if d else float("nan")
 
-
     clav_norm = float(np.hypot(1.0, _CLAV_DROP))
     measured = {
         "pelvis": dist("lfemur", "rfemur") / 2, "lowerback": dist("root", "upperback"),

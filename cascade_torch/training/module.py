@@ -22,7 +22,6 @@ from ..learners.protocol import Learner, OOBLearner, StageRegressor, supports_oo
 log = logging.getLogger(__name__)
 
 
-
 # ------------------------------------------------------------------------------ module
 class CascadeModule:
     """The cascade as a stage-wise LightningModule: builds the fitter, fits one stage per call.

@@ -37,8 +37,6 @@ from .loggers import TensorBoardLogger, flatten_logs
 log = logging.getLogger(__name__)
 
 
-
-
 def _duration(seconds: float) -> str:
     s = int(round(seconds))
     return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"

@@ -23,7 +23,6 @@ def _compose(name, root, out, *overrides):
         return compose(name, overrides=[f"paths.root_dir={root}", f"paths.output_dir={out}", *overrides])
 
 
-
 @pytest.fixture(autouse=True, scope="module")
 def _one_thread():
     """One torch thread, as the train config does (OpenMP spin-waits on a busy machine)."""
@@ -31,6 +30,7 @@ def _one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):

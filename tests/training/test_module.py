@@ -20,7 +20,6 @@ DATA = {"name": "procedural", "source": {"kind": "procedural", "n_clips": 6, "fr
         "split": {"train": 0.6, "val": 0.2, "test": 0.2}, "path": None, "protocol": "random_frame"}
 
 
-
 @pytest.fixture(autouse=True, scope="module")
 def _one_thread():
     """One torch thread, as the train config does (OpenMP spin-waits on a busy machine)."""
@@ -28,6 +27,7 @@ def _one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
 
 @pytest.fixture(scope="module")
 def dm(tmp_path_factory):
