@@ -359,24 +359,95 @@ def fit_to_camera(depth: np.ndarray, expected: Tuple[int, int], path: Optional[P
 
 
 # --------------------------------------------------------------------------- foreground
+def floor_mask(depth: np.ndarray, valid: np.ndarray, fx: float, fy: float, cx: float, cy: float,
+               tol: float = 0.03, min_fraction: float = 0.1, max_tilt_deg: float = 40.0, iters: int = 1000,
+               n_sample: int = 2000, seed: int = 0) -> np.ndarray:
+    """Pixels on the floor: the largest near-horizontal plane of the point cloud (RANSAC).
+
+    Planes through three random points of a subsample of the valid pixels, whose normal
+    lies within `max_tilt_deg` of the camera's vertical (the y axis; a level or slightly
+    tilted camera), are scored by their inliers (distance below `tol`); the best one is
+    refitted to its inliers by least squares. It counts as a floor only when at least
+    `min_fraction` of the valid pixels lie on it (a person alone has about 2 % of its
+    points within 3 cm of any horizontal plane) and at most 2 % lie further than `3 tol`
+    below it (a plane through a body has the legs below). Pixels within `tol` of the floor or below
+    it (on the far side from the camera) are returned.
+
+    Args:
+        depth: (H, W) float32 metres. valid: (H, W) bool pixels with a measurement.
+        fx, fy, cx, cy: intrinsics in pixels.
+        tol: inlier distance, metres. min_fraction: share of the valid pixels a floor needs.
+        max_tilt_deg: largest angle between the plane's normal and the y axis, degrees.
+        iters: RANSAC samples. n_sample: points scored per sample. seed: the sampling (deterministic).
+
+    Returns:
+        (H, W) bool; all False when no floor was found.
+    """
+    H, W = depth.shape
+    vs, us = np.nonzero(valid)
+    out = np.zeros((H, W), bool)
+    if vs.shape[0] < 50:
+        return out
+    z = depth[vs, us].astype(np.float64)
+    P = np.stack([(us - cx) / fx * z, (vs - cy) / fy * z, z], 1)
+    rng = np.random.default_rng(seed)
+    S = P[rng.choice(P.shape[0], min(n_sample, P.shape[0]), replace=False)]
+    tri = S[rng.integers(0, S.shape[0], (iters, 3))]  # (iters, 3 points, 3)
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 1e-9
+    n = n[ok] / norm[ok, None]
+    n = n * np.where(n[:, 1:2] < 0, -1.0, 1.0)  # normals point down (+y), away from the camera's up
+    keep = n[:, 1] >= np.cos(np.deg2rad(max_tilt_deg))
+    if not keep.any():
+        return out
+    n, p0 = n[keep], tri[ok][keep, 0]
+    dist = np.abs(S @ n.T - (p0 * n).sum(1))  # (n_sample, planes)
+    score = (dist < tol).sum(0)
+    cos_max = np.cos(np.deg2rad(max_tilt_deg))
+    # the best-supported candidates in turn (a box top or a plane through the body may beat
+    # a small floor): the first that passes the floor tests
+    for best in np.argsort(-score, kind="stable")[:10]:
+        inl = S[dist[:, best] < tol]
+        if inl.shape[0] < 3:
+            break
+        c = inl.mean(0)
+        nb = np.linalg.svd(inl - c, full_matrices=False)[2][2]
+        nb = nb if nb[1] >= 0 else -nb
+        sd = (P - c) @ nb  # signed: > 0 below the floor
+        # a floor carries min_fraction of the points and has (almost) nothing below it: a
+        # plane through a body has its legs below
+        if (np.abs(sd) < tol).sum() >= min_fraction * P.shape[0] and nb[1] >= cos_max \
+                and (sd > 3 * tol).sum() <= 0.02 * P.shape[0]:
+            on = sd > -tol
+            out[vs[on], us[on]] = True
+            return out
+    return out
+
+
 def extract_foreground(depth: np.ndarray, near: float = 0.5, far: float = 4.5,
                        background: Optional[np.ndarray] = None, margin: float = 0.05, jump: float = 0.1,
                        min_pixels: int = 300, body_depth: float = 0.8, fx: float = 365.5,
-                       max_extent: float = 2.5) -> Foreground:
+                       max_extent: float = 2.5, floor: bool = False, fy: Optional[float] = None,
+                       cx: Optional[float] = None, cy: Optional[float] = None) -> Foreground:
     """The person in one frame.
 
     Without `background`: pixels with `near <= depth <= far`, cut at depth
     discontinuities larger than `jump` (so a wall or a table behind the person
-    separates from it), the largest connected component that could be a person
-    (metric bounding box at most `max_extent` metres wide and high, which rules out
-    walls and floors; the largest of all if none fits), then every other
-    component that touches the person and lies within `body_depth` of its median
-    depth (an arm in front of the torso), and finally the one-pixel rims removed by
-    the cut where their depth fits. With `background` (an empty-scene frame, metres,
+    separates from it), the connected component that looks most like a person among
+    those that could be one (3D extent at most `max_extent` metres wide and high and
+    half that deep, which rules out walls and floors; tall and not box-shaped wins,
+    see `_pick_person`; no person if none fits), then every other component within
+    two pixels of the person, not larger than it, up to `body_depth` in front of its
+    median depth or half that behind (an arm in front of the torso, a leg stepping
+    back; not a box behind), and finally the one-pixel rims removed by the cut where
+    their depth fits. With `background` (an empty-scene frame, metres,
     `BACKGROUND` where empty): pixels in range that are nearer than the scene by
     more than `margin` (+1 % of the depth, sensor noise grows with distance) or
     where the scene has no reading, cleaned by a 3x3 opening, then the same
-    component selection without the discontinuity cut.
+    component selection without the discontinuity cut. With `floor` (and no background
+    frame), the floor plane is found and removed first (`floor_mask`: RANSAC on the point
+    cloud), so that the feet do not join the person to the floor.
 
     Args:
         depth: (H, W) float32 metres, `BACKGROUND` where empty.
@@ -388,6 +459,8 @@ def extract_foreground(depth: np.ndarray, near: float = 0.5, far: float = 4.5,
         body_depth: depth extent within which touching components join the person, metres.
         fx: focal length in pixels (metric size of components).
         max_extent: largest plausible person extent, metres.
+        floor: remove the floor plane first (no background frame only).
+        fy, cx, cy: the other intrinsics for `floor` (fy = fx and the image centre if None).
 
     Returns:
         `Foreground`.
@@ -409,6 +482,11 @@ def extract_foreground(depth: np.ndarray, near: float = 0.5, far: float = 4.5,
         cut = mask
     else:
         mask = valid
+        if floor:
+            H, W = d.shape
+            mask = valid & ~floor_mask(d, valid, fx, fx if fy is None else fy, (W - 1) / 2 if cx is None else cx,
+                                       (H - 1) / 2 if cy is None else cy)
+            valid = mask
         dz = np.where(valid, d, np.float32(np.nan))
         edge = np.zeros_like(valid)
         with np.errstate(invalid="ignore"):
@@ -424,13 +502,17 @@ def extract_foreground(depth: np.ndarray, near: float = 0.5, far: float = 4.5,
         empty = np.zeros_like(mask)
         return Foreground(np.full_like(d, BACKGROUND), empty, False, 0)
     main = _pick_person(lab, stats, d, fx, max_extent, min_pixels)
+    if main == 0:
+        return Foreground(np.full_like(d, BACKGROUND), np.zeros_like(mask), False, 0)
     person = lab == main
     zmed = float(np.median(d[person]))
     # join touching components at a similar depth (a few rounds: chains of pieces)
     medians = {}
     kernel = np.ones((3, 3), np.uint8)
+    # the cut removes a pixel on each side of a discontinuity: pieces of one body lie 2 pixels apart
+    reach = np.ones((5, 5), np.uint8)
     for _ in range(4):
-        grown = cv2.dilate(person.astype(np.uint8), kernel).astype(bool)
+        grown = cv2.dilate(person.astype(np.uint8), reach).astype(bool)
         touching = np.unique(lab[grown & cut & ~person])
         added = False
         for c in touching:
@@ -438,7 +520,12 @@ def extract_foreground(depth: np.ndarray, near: float = 0.5, far: float = 4.5,
                 continue
             if c not in medians:
                 medians[c] = float(np.median(d[lab == c]))
-            if abs(medians[c] - zmed) <= body_depth:
+            # a piece of the body: at its depth and not larger than what was found so far
+            # (walls and furniture touching it are)
+            # (walls and furniture touching it are); in front of it by up to body_depth (an arm
+            # held out), behind it by up to half that (a leg stepping back; a box behind is further)
+            dzc = medians[c] - zmed
+            if -body_depth <= dzc <= 0.5 * body_depth and int(stats[c, cv2.CC_STAT_AREA]) <= int(person.sum()):
                 person |= lab == c
                 added = True
         if not added:
@@ -457,19 +544,28 @@ def extract_foreground(depth: np.ndarray, near: float = 0.5, far: float = 4.5,
 
 def _pick_person(lab: np.ndarray, stats: np.ndarray, d: np.ndarray, fx: float, max_extent: float,
                  min_pixels: int) -> int:
-    """Label of the largest component of person size (metric area), else the largest one."""
+    """Label of the component that looks most like a person among those of person size; 0 if none
+    is (a wall, or a person merged with the scene: no person rather than a wall's pose).
+
+    The score is the metric area times the squared metric height times `1.1 - fill` (fill:
+    the share of its bounding box the component covers): tall, not box-shaped components win
+    over furniture (a box fills its bounding box) and over small pieces.
+    """
     import cv2
 
     best, best_area = 0, -1.0
     for c in range(1, stats.shape[0]):
         n = int(stats[c, cv2.CC_STAT_AREA])
-        if n < min_pixels:
+        if n < min_pixels // 4:  # a far person may be cut into pieces; they are joined afterwards
             continue
-        z = float(np.median(d[lab == c]))
-        w = stats[c, cv2.CC_STAT_WIDTH] * z / fx
-        h = stats[c, cv2.CC_STAT_HEIGHT] * z / fx
-        if w <= max_extent and h <= max_extent and n * z * z > best_area:
-            best, best_area = c, n * z * z
-    if best == 0:
-        best = int(np.argmax(stats[1:, cv2.CC_STAT_AREA])) + 1
+        vs, us = np.nonzero(lab == c)
+        zs = d[vs, us].astype(np.float64)
+        z = float(np.median(zs))
+        # metric extent of the 3D points (2-98 % ranges: a few stray pixels do not count)
+        xs, ys = (us - 0.5 * lab.shape[1]) / fx * zs, (vs - 0.5 * lab.shape[0]) / fx * zs
+        w, h, dz = (float(np.subtract(*np.percentile(a, [98, 2]))) for a in (xs, ys, zs))
+        fill = n / max(int(stats[c, cv2.CC_STAT_WIDTH]) * int(stats[c, cv2.CC_STAT_HEIGHT]), 1)
+        score = n * z * z * h * h * (1.1 - fill)
+        if w <= max_extent and h <= max_extent and dz <= 0.5 * max_extent and score > best_area:
+            best, best_area = c, score
     return best

@@ -9,7 +9,7 @@ import torch
 
 from ..camera.depth_io import list_inputs
 from ..evaluation.tracking import evaluate_tracking
-from ..runtime.infer import Estimator, run_inference
+from ..runtime.infer import CAMERA_KEYS, Estimator, resolve_camera, run_inference
 from .args import CliError, as_bool, error_line, expected_errors, optional_str, parse_overrides
 
 SPEC = {
@@ -18,11 +18,14 @@ SPEC = {
     "input": (optional_str, None),
     "out": (optional_str, None),
     "tracking": (as_bool, False),
+    "camera": (optional_str, None),
+    **{f"camera.{k}": ((int if k in ("width", "height") else float), None) for k in CAMERA_KEYS},
     "background": (optional_str, None),
     "units": (str, "auto"),
     "near": (lambda v: None if v in ("null", "") else float(v), None),
     "far": (lambda v: None if v in ("null", "") else float(v), None),
     "min_pixels": (int, 300),
+    "floor": (as_bool, True),
     "overlay": (as_bool, True),
     "video": (as_bool, False),
     "fps": (float, 30.0),
@@ -46,6 +49,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         model = Estimator(a["model"])
         if a["init_model"] is not None:
             model.set_start(Estimator(Path(a["init_model"])))
+        overrides = {k: a[f"camera.{k}"] for k in CAMERA_KEYS if a[f"camera.{k}"] is not None}
+        if a["camera"] is not None or overrides:
+            model.set_camera(resolve_camera(model.camera, a["camera"], overrides))
         if a["dataset"] is not None:
             every = sorted({0, 10, a["reinit_every"]})
             res = evaluate_tracking(model, Path(a["dataset"]), a["split"], a["protocol"], a["max_frames"],
@@ -58,7 +64,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                                 background=Path(a["background"]) if a["background"] else None, units=a["units"],
                                 near=a["near"], far=a["far"], min_pixels=a["min_pixels"], overlay=a["overlay"],
                                 video=a["video"], fps=a["fps"], max_jump=a["max_jump"],
-                                reinit_every=a["reinit_every"], progress=a["progress"])
+                                reinit_every=a["reinit_every"], progress=a["progress"], floor=a["floor"])
             for n in res["notes"]:
                 print(f"note: {n}", file=sys.stderr)
     except expected_errors() as e:  # bad file, truncated, empty, damaged: one line, no traceback

@@ -366,6 +366,7 @@ DATA: Dict[str, Constraint] = {
     "protocol": (Options(PROTOCOLS), None),
     "on_error": (Options(("stop", "skip")),),
     "verify": (Options(("none", "quick", "full")),),
+    "scene": (Options(("room",)), None),
 }
 """`data` (conf/data/*.yaml), read by `data.build` and checked by `train` / `evaluate`."""
 

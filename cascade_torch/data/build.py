@@ -194,6 +194,25 @@ def place(q: Tensor, height: Tensor, bones: Tensor, body: BodyModel, camera: Cam
     return out
 
 
+def floor_heights(q: Tensor, height: Tensor, bones: Tensor, body: BodyModel) -> Tensor:
+    """The floor plane's y (camera frame, +y down) under poses placed by `place`.
+
+    `place` sets the root's y so that the lowest foot point lies `height` above the floor,
+    the plane `y = camera height`; this inverts it.
+
+    Args:
+        q: (B, 38) placed poses. height: (B,) metres of the lowest foot point above the floor.
+        bones: (B, n_bones).
+
+    Returns:
+        (B,) float64 metres.
+    """
+    rel = q.to(torch.float64).clone()
+    rel[:, 0:3] = 0.0
+    foot = body_bounds(body, rel, bones.to(torch.float64))[2]
+    return q[:, 1].to(torch.float64) + foot + height.to(torch.float64)
+
+
 # ------------------------------------------------------------------ config
 
 
@@ -233,6 +252,7 @@ def _settings(cfg: DictConfig) -> Dict[str, Any]:
     }
     s["source"] = d["source"]
     s["noise"] = d.get("noise")
+    s["scene"] = d.get("scene")
     s["threads"], s["workers"], s["prefetch"] = d["threads"], d["workers"], d["prefetch"]
     s["on_error"] = d["on_error"]  # what to do with a clip that cannot be read: stop or skip
     return s
@@ -333,18 +353,27 @@ def build(cfg: DictConfig) -> Dict[str, Any]:
 class _RenderWorker:
     """Renders and encodes batches; lives in the builder process or in each pool worker."""
 
-    def __init__(self, camera: Mapping[str, float], noise_cfg: Any, threads: Optional[int]) -> None:
+    def __init__(self, camera: Mapping[str, float], noise_cfg: Any, threads: Optional[int],
+                 scene: Optional[str] = None) -> None:
         from ..render.raster import DepthRenderer
 
         if threads:
             torch.set_num_threads(threads)
-        self.renderer = DepthRenderer(Camera.from_dict(dict(camera)), BodyModel(Skeleton.default()))
+        self.camera = Camera.from_dict(dict(camera))
+        self.renderer = DepthRenderer(self.camera, BodyModel(Skeleton.default()))
         self.noise = _noise_model(noise_cfg)
+        self.scene = scene
 
-    def __call__(self, q: Tensor, bones: Tensor, noise_seed: int) -> Tuple[Dict[str, Any], int]:
+    def __call__(self, q: Tensor, bones: Tensor, noise_seed: int, floor_y: Optional[Tensor] = None
+                 ) -> Tuple[Dict[str, Any], int]:
         # A generator per batch: the noise does not depend on which process renders what.
         g = torch.Generator().manual_seed(noise_seed)
         depth, labels = self.renderer(q, bones, noise=self.noise, generator=g)
+        if self.scene == "room" and floor_y is not None:
+            from ..render.scene import add_room, room_depth
+
+            g_room = torch.Generator().manual_seed(noise_seed + 500_000_003)  # its own stream
+            depth, labels = add_room(depth, labels, room_depth(self.camera, q[:, 0:3], floor_y, g_room))
         enc = encode_frames(depth, labels)
         y0, x0, h, w = (enc["bbox"][:, i] for i in range(4))
         H, W = depth.shape[1:]
@@ -355,12 +384,13 @@ class _RenderWorker:
 _WORKER: Optional[_RenderWorker] = None
 
 
-def _pool_init(camera: Mapping[str, float], noise_cfg: Any, threads: Optional[int]) -> None:
+def _pool_init(camera: Mapping[str, float], noise_cfg: Any, threads: Optional[int],
+               scene: Optional[str] = None) -> None:
     global _WORKER
-    _WORKER = _RenderWorker(camera, noise_cfg, threads)
+    _WORKER = _RenderWorker(camera, noise_cfg, threads, scene)
 
 
-def _pool_task(args: Tuple[Tensor, Tensor, int]) -> Tuple[Dict[str, Any], int]:
+def _pool_task(args: Tuple[Any, ...]) -> Tuple[Dict[str, Any], int]:
     if _WORKER is None:
         raise RuntimeError("render worker used before its initialiser ran")
     return _WORKER(*args)
@@ -432,9 +462,9 @@ def _build(cfg: DictConfig, s: Dict[str, Any], t0: float) -> Dict[str, Any]:
 
             # spawn: a forked child would inherit torch's thread pools in an undefined state.
             pool = mp.get_context("spawn").Pool(n_workers, initializer=_pool_init,
-                                               initargs=(cam_dict, s["noise"], s["threads"]))
+                                               initargs=(cam_dict, s["noise"], s["threads"], s["scene"]))
         else:
-            local = _RenderWorker(cam_dict, s["noise"], None)
+            local = _RenderWorker(cam_dict, s["noise"], None, s["scene"])
         with writer:
             queue = _Queue()
 
@@ -445,7 +475,8 @@ def _build(cfg: DictConfig, s: Dict[str, Any], t0: float) -> Dict[str, Any]:
                     bones = sampler.sample(int(q_src.shape[0]), generator=g_body)
                     q = place(q_src, h, bones, body, camera, g_place, **s["placement"]).to(torch.float32)
                     joints = skeleton.joints(q.to(torch.float64), bones.to(torch.float64)).to(torch.float32)
-                task = (q, bones, seed * 1_000_003 + n_batches)
+                floor = floor_heights(q, h, bones, body) if s["scene"] is not None else None
+                task = (q, bones, seed * 1_000_003 + n_batches, floor)
                 n_batches += 1
                 if pool is not None:
                     pending.append((pool.apply_async(_pool_task, (task,)), (q, bones, joints, clip, frame, view)))

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..runtime.infer import Estimator
+from ..runtime.infer import Estimator, InferError
 
 
 def evaluate_tracking(model: Estimator, dataset: Path, split: str = "test", protocol: str = "clip",
@@ -30,17 +30,28 @@ def evaluate_tracking(model: Estimator, dataset: Path, split: str = "test", prot
     rendered again with the body, root position and heading of its first frame and the
     joint angles (and root pitch and roll) of every frame: the person moves as in the
     capture, in place.
+
+    The model must run at the dataset's camera (`Estimator.set_camera`, `infer camera=NAME`).
+
+    Raises:
+        InferError: the dataset was rendered at another camera than the model runs at.
     """
     from tqdm.auto import tqdm
 
     from ..data.dataset import DepthDataset
 
     ds = DepthDataset(dataset, split=split, protocol=protocol)
+    dc, mc = ds.camera.to_dict(), model.camera
+    keys = ("width", "height", "fx", "fy", "cx", "cy")
+    if any(abs(float(mc[k]) - float(dc[k])) > 1e-3 for k in keys):
+        raise InferError(f"dataset {dataset} was rendered at camera {[dc[k] for k in keys]} ({', '.join(keys)}), "
+                         f"the model runs at {[mc[k] for k in keys]}: pass camera=NAME (conf/camera/) or "
+                         f"camera.fx=... camera.fy=... camera.cx=... camera.cy=... matching the dataset")
     # one sequence per (clip, view): every view of a clip has its own body and placement
     clips, views, frs = ds.clips.numpy(), ds.views.numpy(), ds.frames.numpy()
     order = np.lexsort((frs, views, clips))[:max_frames]
     seq = clips.astype(np.int64) * (int(views.max()) + 1 if len(views) else 1) + views
-    res: Dict[str, Any] = {"split": split, "protocol": protocol, "n_frames": int(order.shape[0]),
+    res: Dict[str, Any] = {"camera": {k: float(mc[k]) for k in keys}, "split": split, "protocol": protocol, "n_frames": int(order.shape[0]),
                            "n_clips": int(np.unique(clips[order]).shape[0]),
                            "n_sequences": int(np.unique(seq[order]).shape[0]), "max_jump_m": max_jump}
     if resequence:

@@ -48,18 +48,19 @@ from torch import Tensor, nn
 
 from .. import __version__
 from ..config.constraints import CASCADE, ConfigError, cascade_rules, check
-from ..config.defaults import cascade_defaults
+from ..config.defaults import cascade_defaults, node_defaults
 from ..data.compact import CompactDepth, DepthSource, source_len, source_select
 from ..data.dataset import DepthDataset
 from ..evaluation.metrics import exact_mean, group_errors_cm
 from ..io.checkpoint import CheckpointError
 from ..io.integrity import tensors_sha256
 from ..learners.protocol import Learner, stage_regressor_class, stage_regressor_kinds, supports_oob
-from ..ops.foreground import mean_shift
+from ..ops.foreground import foreground_points as grid_foreground_points
+from ..ops.foreground import grid_rays, mean_shift, person_found
 from ..ops.probes import features_from_image, probe_matrix
 from ..skeleton.definition import Skeleton
 from .features import FEATURE_MODES, FeatureSpec, _intrinsics, compute_features, sample_features
-from .inputs import check_inputs
+from .inputs import check_camera, check_inputs
 from .init import DEFAULT_ROOT, fit_root_offset, foreground_points, pose_from_mode, root_mode
 from .objectives import (
     FEATURE_FRAMES,
@@ -410,6 +411,9 @@ class CascadedPoseRegressor(nn.Module):
     feature_frame: str
     height: int
     width: int
+    near: float
+    far: float
+    person_min_points: int
     init_bandwidth: float
     init_iters: int
     init_stride: int
@@ -430,6 +434,8 @@ class CascadedPoseRegressor(nn.Module):
         self.camera_dict.update(width=W, height=H, near=float(getattr(camera, "near", 0.5)),
                                 far=float(getattr(camera, "far", 4.5)))
         self.height, self.width = H, W
+        self.near, self.far = float(self.camera_dict["near"]), float(self.camera_dict["far"])
+        self.person_min_points = int(node_defaults("person", "runtime")["min_points"])
         self.objective = objective
         missing = (objective is None or root_offset is None or "feature_frame" not in (config or {})
                    or not set(_INIT_KEYS) <= set(init or {}))
@@ -463,6 +469,42 @@ class CascadedPoseRegressor(nn.Module):
         self.register_buffer("default_root", torch.tensor(DEFAULT_ROOT))
         self.stages = nn.ModuleList()
         canonical_(self)
+
+    # ------------------------------------------------------------ camera
+    @torch.jit.export
+    def set_camera(self, fx: float, fy: float, cx: float, cy: float, height: int, width: int,
+                   near: float = 0.5, far: float = 4.5) -> None:
+        """Run on frames of another camera (the features are metric: no re-training).
+
+        The intrinsics are rounded to float32 as the constructor does, so setting the
+        model's own camera changes no bit. A saved model keeps the camera set last.
+
+        Args:
+            fx, fy, cx, cy: intrinsics in pixels. height, width: image size in pixels.
+            near, far: valid depth range in metres (`person`).
+
+        Raises:
+            ValueError: naming the bad value.
+        """
+        check_camera(fx, fy, cx, cy, height, width, near, far)
+        self.intrinsics = torch.tensor([fx, fy, cx, cy], dtype=torch.float32)
+        self.height, self.width = int(height), int(width)
+        self.near, self.far = float(near), float(far)
+        if not torch.jit.is_scripting():
+            v: List[float] = self.intrinsics.tolist()
+            self.camera_dict = {"fx": v[0], "fy": v[1], "cx": v[2], "cy": v[3], "width": self.width,
+                                "height": self.height, "near": self.near, "far": self.far}
+
+    @torch.jit.export
+    def person(self, depth: Tensor) -> Tensor:
+        """(B,) bool: whether each frame shows a person (`ops.foreground.person_found`);
+        False for empty, all-background, NaN, inf, zero and wrong-unit frames."""
+        if depth.dim() != 3 or depth.shape[1] != self.height or depth.shape[2] != self.width:
+            raise ValueError(f"depth must have shape (B, {self.height}, {self.width}), got {depth.shape}")
+        rays = grid_rays(self.intrinsics, self.height, self.width, self.init_stride)
+        pts4, cnt = grid_foreground_points(depth.to(torch.float32).contiguous(), rays, self.init_stride,
+                                           self.init_points)
+        return person_found(pts4, cnt, self.person_min_points, self.near, self.far)
 
     # ------------------------------------------------------------ inference
     def initial(self, depth: Tensor) -> Tuple[Tensor, Tensor]:

@@ -41,3 +41,27 @@ def check_inputs(depth: Tensor, bones: Optional[Tensor], q_init: Optional[Tensor
             raise ValueError(f"q_init must have shape ({B}, {n_dof}), got {q_init.shape}")
         if q_init.numel() > 0 and not bool(torch.isfinite(q_init).all()):
             raise ValueError("q_init must be finite (starting pose: metres and radians), got NaN or inf values")
+
+
+def check_camera(fx: float, fy: float, cx: float, cy: float, height: int, width: int, near: float,
+                 far: float) -> None:
+    """Raise ValueError naming the first impossible camera value (`set_camera` of both estimators).
+
+    Args:
+        fx, fy: focal lengths in pixels, finite and > 0.
+        cx, cy: principal point in pixels, finite, within the image widened by half its size
+            on each side (as `camera.pinhole.Camera` requires).
+        height, width: image size in pixels, > 0.
+        near, far: valid depth range in metres, 0 < near < far < 50 (half of BACKGROUND).
+    """
+    if height <= 0 or width <= 0:
+        raise ValueError(f"camera height and width must be > 0 pixels, got height={height}, width={width}")
+    for name, v in (("fx", fx), ("fy", fy)):
+        if not (v > 0.0 and v < float("inf")):
+            raise ValueError(f"camera {name} must be a finite focal length > 0 pixels, got {v}")
+    if not (-0.5 * width <= cx and cx <= 1.5 * width):
+        raise ValueError(f"camera cx={cx} lies far outside an image of width {width}")
+    if not (-0.5 * height <= cy and cy <= 1.5 * height):
+        raise ValueError(f"camera cy={cy} lies far outside an image of height {height}")
+    if not (near > 0.0 and near < far and far < 50.0):
+        raise ValueError(f"camera depth range must satisfy 0 < near < far < 50 metres, got near={near}, far={far}")

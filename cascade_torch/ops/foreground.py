@@ -261,3 +261,25 @@ def mean_shift_cm(pt4: Tensor, bandwidth: float = 0.15, iters: int = 10) -> Tens
         w = s[:, 3:]
         m = torch.where(w > 0, s[:, :3] / w.clamp_min(1e-30), m)
     return m0 + m
+
+
+def person_found(points: Tensor, count: Tensor, min_points: int, near: float, far: float) -> Tensor:
+    """Whether each frame shows a person: enough foreground, at a depth the camera measures.
+
+    Empty, all-background, NaN, inf and zero frames have no foreground (`is_foreground`);
+    frames in other units (centimetres, millimetres read as metres) have none either or
+    their surfaces lie outside [near, far].
+
+    Args:
+        points: (B, 4, M) from `foreground_points` (rows x, y, z, 1).
+        count: (B,) long foreground grid pixels per frame.
+        min_points: fewer foreground grid pixels count as no person.
+        near, far: the camera's depth range, metres; the median foreground depth must lie in it.
+
+    Returns:
+        (B,) bool.
+    """
+    z = points[:, 2]
+    med = z.median(dim=1).values
+    finite = torch.isfinite(points[:, 0:3]).all(2).all(1)
+    return (count >= min_points) & (med >= near) & (med <= far) & finite

@@ -736,6 +736,30 @@ def affine_chain(tree: KinematicTree, joints: Sequence[int], root_transform: Opt
     )
 
 
+def chain_with_root(am_row: Tensor, am12: Tensor, root_transform: Tensor) -> Tuple[Tensor, Tensor]:
+    """An `AffineChain`'s constant transforms with a new `root_transform` above the root.
+
+    `affine_chain(..., root_transform)` keeps that transform as node 1's constant part
+    (nothing else of the chain depends on it), so replacing node 1's entries equals
+    building the chain again with the new transform (to the bit: both round the same
+    float64 values to the dtype of `am_row`).
+
+    Args:
+        am_row: (1, 16 n) `AffineChain.am_row` of a chain built with a root transform.
+        am12: (12 n, 1) `AffineChain.am12` of the same chain.
+        root_transform: (4, 4) the new transform (e.g. `ops.probes.folded_camera`).
+
+    Returns:
+        am_row (1, 16 n), am12 (12 n, 1): new tensors, the inputs are not changed.
+    """
+    r = root_transform.to(am_row.dtype)
+    a = am_row.clone()
+    a[0, 16:32] = r.reshape(16)
+    b = am12.clone()
+    b[12:24, 0] = r[0:3].reshape(12)
+    return a, b
+
+
 def chain_inputs(q: Tensor, bones: Tensor, node_dof: Tensor) -> Tensor:
     """The rows an `AffineChain`'s local transforms are linear in.
 

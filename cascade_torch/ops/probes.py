@@ -127,6 +127,23 @@ def project_probes(X: Tensor, intrinsics: Tensor, height: int, width: int) -> Tu
     return u, v, inside
 
 
+def folded_camera(fx: float, fy: float, cx: float, cy: float, shift: float) -> Tensor:
+    """The camera matrix the runtime folds into its joint transforms (`project_folded`).
+
+    `floor(u w / w)` of the product with a camera-frame point is its pixel column for
+    `shift` 0.5 (nearest pixel) and its column in an image padded by one pixel for 1.5.
+
+    Args:
+        fx, fy, cx, cy: intrinsics in pixels.
+        shift: added to the principal point, pixels.
+
+    Returns:
+        (4, 4) float64 `[[fx, 0, cx + shift, 0], [0, fy, cy + shift, 0], [0, 0, 1, 0], [0, 0, 0, 1]]`.
+    """
+    return torch.tensor([[fx, 0.0, cx + shift, 0.0], [0.0, fy, cy + shift, 0.0], [0.0, 0.0, 1.0, 0.0],
+                         [0.0, 0.0, 0.0, 1.0]], dtype=torch.float64)
+
+
 def project_folded(uvw: Tensor, height: int, width: int) -> Tuple[Tensor, Tensor]:
     """Flat pixel index of probes given in camera-folded homogeneous pixel coordinates.
 

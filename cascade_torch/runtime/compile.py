@@ -34,19 +34,28 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ..model.inputs import check_inputs  # input checks of forward (kept apart from the kernels' imports)
+from ..model.inputs import check_camera, check_inputs  # input checks of forward (kept apart from the kernels' imports)
 from .. import BACKGROUND
 from ..learners.protocol import ForestTables, LinearTables, RuntimeTables
 from ..model.init import pose_from_mode
-from ..ops.foreground import foreground_points, grid_rays, mean_shift_cm
+from ..ops.foreground import foreground_points, grid_rays, mean_shift_cm, person_found
 from ..ops.kinematics import (
     affine_chain,
     chain_frames_batched,
     chain_frames_single,
     chain_inputs,
+    chain_with_root,
     frame_dofs,
 )
-from ..ops.probes import combine_probes, gather_depth, probe_offsets, project_folded, relative_depth, transform_probes
+from ..ops.probes import (
+    combine_probes,
+    folded_camera,
+    gather_depth,
+    probe_offsets,
+    project_folded,
+    relative_depth,
+    transform_probes,
+)
 from ..ops.trees import ForestError, TreeArrays, TreeTables, block_leaf_ids, build_tree_tables, use_block_matmul
 
 __all__ = ["FastCascade", "FastStage", "RuntimeBuildError", "forest_arrays", "block_tables", "fk_plan",
@@ -291,11 +300,9 @@ class FastStage(nn.Module):
                 sel = torch.tensor([4 * a + c for a in used for c in range(4)], dtype=torch.long)
                 self.group_A.append(Ag[sel].contiguous())
                 self.group_rows.append(self.probe_rows.view(3, na4)[:, sel].reshape(-1).contiguous())
-        self.register_buffer("uv_lo1", torch.zeros(2, 1))
-        self.register_buffer("uv_hi1", torch.tensor([[width - 1.0], [height - 1.0]]))
-        self.register_buffer("uv_hi_pad1", torch.tensor([[width + 1.0], [height + 1.0]]))
-        self.register_buffer("lin_img", torch.tensor([[1.0, float(width)]]))
-        self.register_buffer("lin_pad", torch.tensor([[1.0, float(width + 2)]]))
+        for k in ("uv_lo1", "uv_hi1", "uv_hi_pad1", "lin_img", "lin_pad"):
+            self.register_buffer(k, torch.zeros(0))
+        self._set_bounds()
         self.register_buffer("diff_row", torch.tensor([[1.0, -1.0]]))
         # forest tables (kind 0) / linear weights (kind 1); empty where unused
         self.n_trees = 0
@@ -308,6 +315,30 @@ class FastStage(nn.Module):
                       ("lin_w_x", torch.float32), ("lin_b", torch.float32), ("lin_dofs", torch.long),
                       ("lin_beta", torch.float32)):
             self.register_buffer(k, torch.zeros(0, dtype=dt))
+
+    @torch.jit.export
+    def set_camera(self, fx: float, fy: float, cx: float, cy: float, height: int, width: int) -> None:
+        """Fold another camera into the stage: the FK chains' camera node and the image bounds.
+
+        At the camera the stage was built with, every tensor comes out with the same bits
+        (`ops.kinematics.chain_with_root`).
+
+        Args:
+            fx, fy, cx, cy: intrinsics in pixels. height, width: image size in pixels.
+        """
+        self.am_row, self.am12 = chain_with_root(self.am_row, self.am12, folded_camera(fx, fy, cx, cy, 0.5))
+        self.am_pad_row, _ = chain_with_root(self.am_pad_row, self.am12, folded_camera(fx, fy, cx, cy, 1.5))
+        self.height, self.width = int(height), int(width)
+        self._set_bounds()
+
+    def _set_bounds(self) -> None:
+        """The image-size constants of `probe` (off-image clamps, flat pixel index rows)."""
+        H, W = float(self.height), float(self.width)
+        self.uv_lo1 = torch.zeros(2, 1)
+        self.uv_hi1 = torch.tensor([[W - 1.0], [H - 1.0]])
+        self.uv_hi_pad1 = torch.tensor([[W + 1.0], [H + 1.0]])
+        self.lin_img = torch.tensor([[1.0, W]])
+        self.lin_pad = torch.tensor([[1.0, W + 2.0]])
 
     @torch.jit.unused
     def set_forest(self, tables: TreeTables, out_map: Tensor) -> None:
@@ -428,6 +459,9 @@ class FastCascade(nn.Module):
 
     height: int
     width: int
+    near: float
+    far: float
+    person_min_points: int
     init_bandwidth: float
     init_iters: int
     init_stride: int
@@ -449,6 +483,9 @@ class FastCascade(nn.Module):
         self.stages = nn.ModuleList()
         self.height = 0
         self.width = 0
+        self.near = 0.5
+        self.far = 4.5
+        self.person_min_points = 1
         # placeholders of the TorchScript attributes: from_model copies the model's values
         self.init_bandwidth = 0.0
         self.init_iters = 0
@@ -470,7 +507,7 @@ class FastCascade(nn.Module):
     @classmethod
     @torch.jit.unused
     def from_model(cls, model: nn.Module, small_batch: int = DEFAULT_SMALL_BATCH, fuse: bool = True,
-                   block_depth: Optional[int] = None) -> "FastCascade":
+                   block_depth: Optional[int] = None, person_min_points: Optional[int] = None) -> "FastCascade":
         """Re-pack a trained `CascadedPoseRegressor` (pose_gradient or euler objective).
 
         Args:
@@ -478,6 +515,8 @@ class FastCascade(nn.Module):
             small_batch: batches up to this size use the block-parallel forest path.
             fuse: run independent stages (the limbs of one round) as one fused stage.
             block_depth: forest block depth L (auto if None).
+            person_min_points: foreground grid pixels a frame needs to show a person
+                (`person`); None: `person.min_points` of conf/runtime.yaml.
 
         Raises:
             RuntimeBuildError: joint_position models (their state is not q) or an unknown
@@ -490,6 +529,13 @@ class FastCascade(nn.Module):
         skel = model.skeleton
         self = cls()
         self.height, self.width = int(model.height), int(model.width)
+        self.near = float(model.camera_dict.get("near", 0.5))
+        self.far = float(model.camera_dict.get("far", 4.5))
+        if person_min_points is None:
+            from ..config.defaults import node_defaults
+
+            person_min_points = int(node_defaults("person", "runtime")["min_points"])
+        self.person_min_points = int(person_min_points)
         self.init_bandwidth = float(model.init_bandwidth)
         self.init_iters = int(model.init_iters)
         self.init_stride = int(model.init_stride)
@@ -566,8 +612,7 @@ class FastCascade(nn.Module):
 
         def cam(shift: float) -> np.ndarray:
             # floor(u + shift) is the probe's pixel column (shift 0.5: nearest; 1.5: in the padded image)
-            return np.array([[fx, 0.0, cx + shift, 0.0], [0.0, fy, cy + shift, 0.0], [0.0, 0.0, 1.0, 0.0],
-                             [0.0, 0.0, 0.0, 1.0]])
+            return folded_camera(fx, fy, cx, cy, shift).numpy()
 
         # feature_frame "root": the probes turn with the root's (camera-premultiplied)
         # rotation and start at their joint's position, so the plan needs the root too
@@ -644,6 +689,52 @@ class FastCascade(nn.Module):
         # leaf values in tree order (T, D) per sample.
         stage.set_forest(tables, out_map.float())
         return stage
+
+    # ------------------------------------------------------------------ camera
+    @torch.jit.export
+    def set_camera(self, fx: float, fy: float, cx: float, cy: float, height: int, width: int,
+                   near: float = 0.5, far: float = 4.5) -> None:
+        """Run on frames of another camera: recompute every constant the camera is folded into.
+
+        The features are metric (probe offsets in metres, projected through the camera), so a
+        model trained at one camera estimates poses on another's frames. The intrinsics are
+        rounded to float32 first, as `from_model` does: at the model's own camera every
+        constant, and so every prediction, keeps its bits.
+
+        Args:
+            fx, fy, cx, cy: intrinsics in pixels (fx, fy > 0, finite).
+            height, width: image size in pixels (> 0).
+            near, far: the camera's valid depth range in metres, 0 < near < far < 50 (`person`).
+
+        Raises:
+            ValueError: naming the bad value.
+        """
+        check_camera(fx, fy, cx, cy, height, width, near, far)
+        intr = torch.tensor([fx, fy, cx, cy], dtype=torch.float32)
+        self.intrinsics = intr
+        self.height, self.width = int(height), int(width)
+        self.near, self.far = float(near), float(far)
+        self.init_rays = grid_rays(intr, self.height, self.width, self.init_stride)
+        v: List[float] = intr.tolist()
+        for st in self.stages:
+            st.set_camera(v[0], v[1], v[2], v[3], self.height, self.width)
+
+    @torch.jit.export
+    def camera(self) -> List[float]:
+        """The camera the model runs at: [fx, fy, cx, cy, height, width, near, far]."""
+        v: List[float] = self.intrinsics.tolist()
+        return [v[0], v[1], v[2], v[3], float(self.height), float(self.width), self.near, self.far]
+
+    @torch.jit.export
+    def person(self, depth: Tensor) -> Tensor:
+        """(B,) bool: whether each frame shows a person (`ops.foreground.person_found`).
+
+        False for empty, all-background, NaN, inf and zero frames and for frames in other
+        units; `forward` returns the unrefined initial pose there, which is not an estimate.
+        """
+        depth = self.fit_input(depth)
+        pts4, cnt = foreground_points(depth, self.init_rays, self.init_stride, self.init_points)
+        return person_found(pts4, cnt, self.person_min_points, self.near, self.far)
 
     # ------------------------------------------------------------------ inference
     @torch.jit.export

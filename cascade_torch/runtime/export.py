@@ -113,6 +113,17 @@ class EagerExport(nn.Module):
             raise ValueError("this model (joint_position objective) cannot start from q_init")
         return self.model(depth, bones)
 
+    @torch.jit.export
+    def set_camera(self, fx: float, fy: float, cx: float, cy: float, height: int, width: int,
+                   near: float = 0.5, far: float = 4.5) -> None:
+        """`CascadedPoseRegressor.set_camera`."""
+        self.model.set_camera(fx, fy, cx, cy, height, width, near, far)
+
+    @torch.jit.export
+    def person(self, depth: Tensor) -> Tensor:
+        """`CascadedPoseRegressor.person`: (B,) bool."""
+        return self.model.person(depth)
+
 
 def build_module(model: nn.Module, small_batch: int = 8, fuse: bool = True) -> nn.Module:
     """The eager module to script: `FastCascade` (pose_gradient / euler) or `EagerExport`."""
@@ -127,7 +138,7 @@ def script_module(module: nn.Module, freeze: bool = True) -> torch.jit.ScriptMod
     """`torch.jit.script`, optionally frozen (buffers folded in as constants)."""
     s = torch.jit.script(module.eval())
     if freeze:
-        keep = [m for m in ("initial_pose", "joints") if hasattr(s, m)]
+        keep = [m for m in ("initial_pose", "joints", "set_camera", "camera", "person") if hasattr(s, m)]
         s = torch.jit.freeze(s, preserved_attrs=keep)
     return s
 

@@ -1,8 +1,15 @@
 """Pose estimation on recorded depth files: joints per frame, overlays, video, tracking.
 
     python -m cascade_torch.infer model=FILE input=PATH out=DIR [tracking=false]
-        [background=FILE] [units=auto] [near=..] [far=..] [min_pixels=300]
+        [camera=NAME] [camera.fx=.. camera.fy=.. camera.cx=.. camera.cy=..]
+        [background=FILE] [floor=true] [units=auto] [near=..] [far=..] [min_pixels=300]
         [overlay=true] [video=false] [fps=30]
+
+`camera=NAME` runs the model at the intrinsics of a preset of `conf/camera/` (kinect_v1,
+kinect_v2, half_res, azure_nfov, azure_wfov, realsense_d435, realsense_d435_720p, orbbec);
+`camera.KEY=VALUE` (fx, fy, cx, cy, width, height, near, far) changes single values of it
+(or of the model's own camera). The features are metric, so a model trained at one camera
+runs on another's frames without re-training (`FastCascade.set_camera`).
 
 `model` is an exported TorchScript file (`export`), or a checkpoint (then the
 runtime is built in memory). `input` is a folder, a depth file, a `.txt` list or a
@@ -44,9 +51,56 @@ from ..evaluation.draw import (JOINT_RGB, colour_depth, draw_skeleton, project_j
 from ..io.atomic import atomic_write
 from .export import META_FILE, ExportError, verify_archive
 
+CAMERA_KEYS = ("width", "height", "fx", "fy", "cx", "cy", "near", "far")
+
 
 class InferError(ValueError):
     """Bad inference arguments (missing model metadata, unusable output folder, ...)."""
+
+
+def camera_presets() -> List[str]:
+    """Names of the camera presets (`conf/camera/*.yaml`)."""
+    from ..config import CONF_DIR
+
+    return sorted(p.stem for p in (Path(CONF_DIR) / "camera").glob("*.yaml"))
+
+
+def resolve_camera(base: Dict[str, Any], name: Optional[str] = None,
+                   overrides: Optional[Dict[str, float]] = None) -> Dict[str, Any]:
+    """The camera to run at: preset `name` (or `base`, the model's own) with `overrides` applied.
+
+    Args:
+        base: the model's camera (dict with `CAMERA_KEYS`).
+        name: a preset of `conf/camera/` or None.
+        overrides: single values (keys of `CAMERA_KEYS`).
+
+    Returns:
+        dict with every key of `CAMERA_KEYS`, validated by `camera.pinhole.Camera`.
+
+    Raises:
+        InferError: an unknown preset or key, or impossible intrinsics (naming the value).
+    """
+    from ..camera.pinhole import Camera, CameraConfigError
+
+    cam = {k: base[k] for k in CAMERA_KEYS if k in base}
+    if name is not None:
+        if name not in camera_presets():
+            raise InferError(f"camera={name!r} is not a preset; expected one of {camera_presets()} "
+                             f"(conf/camera/NAME.yaml)")
+        import yaml
+
+        from ..config import CONF_DIR
+
+        preset = yaml.safe_load((Path(CONF_DIR) / "camera" / f"{name}.yaml").read_text())
+        cam = {k: preset[k] for k in CAMERA_KEYS if k in preset}
+    for k, v in (overrides or {}).items():
+        if k not in CAMERA_KEYS:
+            raise InferError(f"camera.{k} is not a camera key; expected one of {list(CAMERA_KEYS)}")
+        cam[k] = v
+    try:
+        return Camera.from_dict(cam).to_dict()
+    except CameraConfigError as e:
+        raise InferError(str(e)) from None
 
 
 # --------------------------------------------------------------------------- model
@@ -99,6 +153,29 @@ class Estimator:
         self.parents: List[int] = list(meta.get("parents", []))
         self.start: Optional["Estimator"] = None
 
+    def set_camera(self, camera: Dict[str, Any]) -> None:
+        """Run at another camera (a dict with `CAMERA_KEYS`, see `resolve_camera`); also the start model's.
+
+        Raises:
+            InferError: the model file predates run-time intrinsics (export it again).
+        """
+        if not hasattr(self.module, "set_camera"):
+            raise InferError("this exported model has no set_camera (it predates run-time intrinsics); export it "
+                             "again with python -m cascade_torch.export")
+        c = {k: camera[k] for k in CAMERA_KEYS}
+        self.module.set_camera(float(c["fx"]), float(c["fy"]), float(c["cx"]), float(c["cy"]), int(c["height"]),
+                               int(c["width"]), float(c["near"]), float(c["far"]))
+        self.camera = {**self.camera, **c}
+        if self.start is not None:
+            self.start.set_camera(camera)
+
+    def person(self, depth: Tensor) -> bool:
+        """Whether the model finds a person in one frame (1, H, W); True for models without the check."""
+        if not hasattr(self.module, "person"):
+            return True
+        with torch.no_grad():
+            return bool(self.module.person(depth)[0])
+
     @property
     def shape(self) -> Tuple[int, int]:
         return int(self.camera["height"]), int(self.camera["width"])
@@ -122,9 +199,13 @@ class Estimator:
 def run_inference(model: Estimator, inputs: Sequence[Path], out: Path, tracking: bool = False,
                   background: Optional[Path] = None, units: str = "auto", near: Optional[float] = None,
                   far: Optional[float] = None, min_pixels: int = 300, overlay: bool = True, video: bool = False,
-                  fps: float = 30.0, max_jump: float = 0.5, reinit_every: int = 0, progress: bool = True
-                  ) -> Dict[str, Any]:
+                  fps: float = 30.0, max_jump: float = 0.5, reinit_every: int = 0, progress: bool = True,
+                  floor: bool = True) -> Dict[str, Any]:
     """Estimate poses for every frame of `inputs`; write JSON, CSV, overlays (and an MP4).
+
+    Without a `background` frame the person is cut from the scene by `extract_foreground`:
+    with `floor`, the floor plane is removed first (RANSAC), then depth range, depth
+    discontinuities and the connected component that looks like a person.
 
     Returns:
         summary dict: frames, frames with a person, notes, timing, output paths.
@@ -178,12 +259,16 @@ def run_inference(model: Estimator, inputs: Sequence[Path], out: Path, tracking:
     t_model = 0.0
     n_model = 0
     for i, (p, t, d) in enumerate(tqdm(frames, desc="infer", unit="frame", disable=not progress)):
-        fg = extract_foreground(d, near, far, background=bg, min_pixels=min_pixels, fx=float(cam["fx"]))
-        rec: Dict[str, Any] = {"index": i, "file": p.name, "frame_in_file": t, "person": bool(fg.person),
+        fg = extract_foreground(d, near, far, background=bg, min_pixels=min_pixels, fx=float(cam["fx"]),
+                                floor=floor, fy=float(cam["fy"]), cx=float(cam["cx"]), cy=float(cam["cy"]))
+        x = torch.from_numpy(fg.depth).unsqueeze(0)
+        # both must find the person: the extraction (enough pixels in one component) and the
+        # model's own check (foreground grid points at a depth the camera measures)
+        found = bool(fg.person) and model.person(x)
+        rec: Dict[str, Any] = {"index": i, "file": p.name, "frame_in_file": t, "person": found,
                                "n_pixels": fg.n_pixels}
         J = None
-        if fg.person:
-            x = torch.from_numpy(fg.depth).unsqueeze(0)
+        if found:
             t0 = time.perf_counter()
             if tracking and reinit_every > 0 and n_tracked >= reinit_every:
                 q_prev, n_tracked = None, 0

@@ -37,6 +37,10 @@ placement:
   margin_px: 2                  # free pixels at the image border
 # Kinect v2 sensor noise (cascade_torch.render.noise.KinectNoise keyword arguments), or null for exact depth.
 noise: null
+# What surrounds the person: null (nothing: background everywhere else) or room (a floor
+# under the feet, walls and boxes behind and beside at random distances; the labels stay
+# the person's; cascade_torch.render.scene).
+scene: null
 # A clip that cannot be read (or gives non-finite poses): stop the build naming it, or skip it.
 on_error: stop
 # Checksums of a cached dataset compared when a run opens it: full (every byte, once per run),

@@ -162,3 +162,41 @@ def test_fit_to_camera_integer_multiple():
     assert none is None and same is d
     with pytest.raises(DepthFileError, match="x.png"):
         fit_to_camera(d, (100, 100), "x.png")
+
+
+def test_foreground_in_a_room_without_a_background_frame():
+    # rendered rooms (floor, walls, boxes): the floor plane is removed by RANSAC, the person
+    # is the component that looks like one; person pixels recall and precision against labels
+    import torch
+
+    from cascade_torch.camera.depth_io import floor_mask
+    from cascade_torch.camera.pinhole import Camera
+    from cascade_torch.data.build import floor_heights, place
+    from cascade_torch.render.raster import render
+    from cascade_torch.render.scene import add_room, room_depth
+    from cascade_torch.skeleton.body import BodyModel
+    from cascade_torch.skeleton.definition import Skeleton
+
+    cam = Camera(256, 212, 182.75, 182.75, 127.5, 105.5)
+    sk = Skeleton.default()
+    g = torch.Generator().manual_seed(2)
+    n = 12
+    q = sk.a_pose().expand(n, -1).clone().double()
+    q[:, 6:] += 0.2 * torch.randn(n, 32, generator=g, dtype=torch.float64)
+    bones = sk.default_bones().expand(n, -1).clone()
+    h = torch.zeros(n, dtype=torch.float64)
+    body = BodyModel(sk)
+    qp = place(q, h, bones, body, cam, g).float()
+    person, labels = render(qp, bones, cam)
+    depth, labels = add_room(person, labels, room_depth(cam, qp[:, 0:3], floor_heights(qp, h, bones, body), g))
+    tp = fp = fn = 0
+    for i in range(n):
+        d, lab = depth[i].numpy(), labels[i].numpy() > 0
+        fg = extract_foreground(d, cam.near, cam.far, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, floor=True)
+        tp += int((fg.mask & lab).sum())
+        fp += int((fg.mask & ~lab).sum())
+        fn += int((~fg.mask & lab).sum())
+        # the person alone has no floor
+        p = person[i].numpy()
+        assert not floor_mask(p, p < 50, cam.fx, cam.fy, cam.cx, cam.cy).any()
+    assert tp / (tp + fn) > 0.95 and tp / (tp + fp) > 0.95

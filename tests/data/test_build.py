@@ -208,3 +208,20 @@ def test_bad_clip_stops_or_is_skipped(tmp_path):
     with pytest.raises(B.BuildConfigError, match="on_error"):
         B.build(_cfg(base + ["data.on_error=maybe"]))
     assert not (tmp_path / "out").exists()
+
+
+def test_room_scene_surrounds_the_person_and_keeps_labels(tmp_path):
+    a, b = tmp_path / "plain", tmp_path / "room"
+    B.build(_cfg(TINY + [f"data.output={a}", "seed=3"]))
+    B.build(_cfg(TINY + [f"data.output={b}", "seed=3", "data.scene=room"]))
+    pa, pb = DepthDataset(a, split="all"), DepthDataset(b, split="all")
+    assert len(pa) == len(pb) == 20 and torch.equal(pa.q, pb.q) and torch.equal(pa.bones, pb.bones)
+    xa, xb = pa.batch(np.arange(20)), pb.batch(np.arange(20))
+    person = xb["labels"] > 0
+    # the room fills most of the image, the person's labelled pixels read the person's depth
+    assert float((xb["depth"] < 50).float().mean()) > 0.5 and float((xa["depth"] < 50).float().mean()) < 0.2
+    assert torch.equal(xb["depth"][person], xa["depth"][person])
+    # labels are the person's, except where the room is nearer (a sole below the floor)
+    assert int((xa["labels"] > 0).sum() - person.sum()) <= 0.01 * int((xa["labels"] > 0).sum())
+    with pytest.raises(B.BuildConfigError, match="scene"):
+        B.build(_cfg(TINY + [f"data.output={tmp_path / 'x'}", "data.scene=garden"]))

@@ -347,3 +347,32 @@ def test_perturbed_start_trains_a_tracking_cascade(data):
     assert abs(err - fitter._errors(fitter._val)["mean_joint_error_cm"]) < 1e-3
     with pytest.raises(ValueError, match="init_noise"):
         _cfg(init_noise=(0.05, -0.1, 0.1))
+
+
+def test_set_camera_runs_the_model_on_another_cameras_frames(fitted, data, tmp_path):
+    # the features are metric: the same poses rendered at another camera give about the same error
+    import copy
+
+    fitter, _, _, _ = fitted
+    _, val = data
+    model = copy.deepcopy(fitter.model).eval()
+    other = Camera(320, 240, 280.0, 282.0, 158.3, 121.7)
+    d_other, _ = render(val.q_star, val.bones, other)
+    truth = model.skeleton.joints(val.q_star, val.bones)
+
+    def err(J):
+        return float((J - truth).norm(dim=-1).mean()) * 100.0
+
+    err_own = err(model(val.depth, val.bones)[1])
+    model.set_camera(other.fx, other.fy, other.cx, other.cy, other.height, other.width, other.near, other.far)
+    assert model.camera_dict["width"] == 320 and model.height == 240
+    J = model(d_other, val.bones)[1]
+    assert err(J) < err_own + 2.0
+    sm = torch.jit.script(model)
+    assert torch.equal(sm(d_other, val.bones)[1], J)
+    model.save(tmp_path / "m.safetensors")
+    back = CascadedPoseRegressor.load(tmp_path / "m.safetensors")
+    assert back.camera_dict == model.camera_dict and torch.equal(back(d_other, val.bones)[1], J)
+    assert model.person(d_other).all() and not model.person(torch.zeros(2, 240, 320)).any()
+    with pytest.raises(ValueError, match="fx"):
+        model.set_camera(-1.0, 1.0, 1.0, 1.0, 240, 320)

@@ -235,3 +235,99 @@ def test_runtime_root_feature_frame_equals_model(frames):
         # the large-batch path (level walk, per-limb feature passes) with root frames
         q1, j1 = torch.jit.script(FastCascade.from_model(m, small_batch=1))(frames)
         assert (j0 - j1).abs().max() < TOL and (q0 - q1).abs().max() < TOL
+
+
+# ---------------------------------------------------------------------------- camera at run time
+OTHER = {"fx": 290.3, "fy": 288.7, "cx": 161.2, "cy": 118.9, "height": 240, "width": 320, "near": 0.5, "far": 4.5}
+
+
+def _set(m, cam):
+    m.set_camera(cam["fx"], cam["fy"], cam["cx"], cam["cy"], cam["height"], cam["width"], cam["near"], cam["far"])
+
+
+def _golden_predictions():
+    out = {}
+    for mode in ("depth_difference", "relative"):
+        m = synthetic_model(2, 3, 2, n_trees=4, max_depth=7, n_features=48, n_samples=600, seed=3, step_scale=0.3,
+                            feature_mode=mode)
+        d = sample_frames(m.camera_dict, 6, seed=1)
+        d[3] = BACKGROUND
+        s = torch.jit.script(FastCascade.from_model(m))
+        with torch.no_grad():
+            out[mode + "/eager"] = torch.cat([t.reshape(6, -1) for t in m(d)], 1)
+            out[mode + "/runtime6"] = torch.cat([t.reshape(6, -1) for t in s(d)], 1)
+            out[mode + "/runtime1"] = torch.cat([torch.cat([t.reshape(1, -1) for t in s(d[i:i + 1])], 1)
+                                                 for i in range(6)])
+    return out
+
+
+def test_training_camera_predictions_keep_their_bits():
+    # golden file written by the code before intrinsics became settable (one thread, as here)
+    from pathlib import Path
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        got = _golden_predictions()
+    finally:
+        torch.set_num_threads(n)
+    want = torch.load(Path(__file__).with_name("golden_training_camera.pt"))
+    assert sorted(got) == sorted(want)
+    for k in want:
+        assert torch.equal(got[k], want[k]), k
+
+
+def test_set_camera_round_trip_keeps_bits(model, frames):
+    fc = FastCascade.from_model(model)
+    s = torch.jit.script(FastCascade.from_model(model))
+    with torch.no_grad():
+        ref = [fc(frames), fc(frames[:1]), s(frames), s(frames[:1])]
+        own = dict(model.camera_dict)
+        for m in (fc, s):
+            _set(m, OTHER)
+            _set(m, own)
+        got = [fc(frames), fc(frames[:1]), s(frames), s(frames[:1])]
+    for a, b in zip(ref, got):
+        assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+
+
+def test_set_camera_equals_a_runtime_built_at_that_camera():
+    m = synthetic_model(2, 3, 2, n_trees=4, max_depth=7, n_features=48, n_samples=600, seed=3, step_scale=0.3)
+    frames = sample_frames(OTHER, 5, seed=2)
+    fc = FastCascade.from_model(m)  # built at Kinect v2
+    frozen = torch.jit.freeze(torch.jit.script(FastCascade.from_model(m)).eval(),
+                              preserved_attrs=["set_camera", "camera", "person"])
+    own = dict(m.camera_dict)
+    _set(fc, OTHER)
+    _set(frozen, OTHER)
+    _set(m, OTHER)  # the eager model at the new camera
+    built = FastCascade.from_model(m)
+    with torch.no_grad():
+        q0, j0 = m(frames)
+        for est in (fc, frozen, built):
+            for s in (slice(0, 5), slice(2, 3)):
+                q1, j1 = est(frames[s])
+                assert (j0[s] - j1).abs().max() < TOL and (q0[s] - q1).abs().max() < TOL
+        # the setter and a build at the camera give the same bits
+        for s in (slice(0, 5), slice(2, 3)):
+            assert torch.equal(fc(frames[s])[0], built(frames[s])[0])
+        assert (q0 - m.initial(frames)[0]).abs().max() > 0.05
+    assert frozen.camera()[4:6] == [240.0, 320.0]
+    _set(m, own)
+
+
+@pytest.mark.parametrize("bad", [{"fx": 0.0}, {"fy": float("nan")}, {"cx": 5000.0}, {"height": 0},
+                                 {"near": 5.0}, {"far": 80.0}])
+def test_set_camera_refuses_impossible_values(model, scripted, bad):
+    cam = {**OTHER, **bad}
+    for m in (FastCascade.from_model(model), scripted, model):
+        with pytest.raises((ValueError, torch.jit.Error), match="camera"):
+            _set(m, cam)
+
+
+def test_person_flags_frames_without_a_person(model, frames, scripted):
+    H, W = model.height, model.width
+    bad = torch.stack([torch.zeros(H, W), torch.full((H, W), float("nan")), torch.full((H, W), float("inf")),
+                       torch.full((H, W), BACKGROUND), frames[0] * 100.0, frames[0]])
+    for m in (model, scripted, FastCascade.from_model(model)):
+        assert m.person(bad).tolist() == [False] * 5 + [True]

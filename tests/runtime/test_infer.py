@@ -148,3 +148,79 @@ def test_tracking_evaluation_runs_one_sequence_per_view(setup, tmp_path, capsys)
     assert r["n_frames"] == 16 and r["n_sequences"] == n_seq
     for mode in ("single_frame", "tracking", "tracking_reinit_10"):
         assert math.isfinite(r[mode]["mean_joint_error_cm"]) and r[mode]["fps"] > 0
+
+
+# ---------------------------------------------------------------------------- cameras, person
+def test_camera_presets_say_their_source():
+    from cascade_torch.camera.pinhole import Camera
+    from cascade_torch.config import CONF_DIR
+    from cascade_torch.runtime.infer import camera_presets, resolve_camera
+
+    names = camera_presets()
+    want = {"kinect_v1": (640, 480), "kinect_v2": (512, 424), "azure_nfov": (640, 576), "azure_wfov": (512, 512),
+            "realsense_d435": (848, 480), "realsense_d435_720p": (1280, 720), "orbbec": (640, 480)}
+    for n, (w, h) in want.items():
+        assert n in names
+        text = (Path(CONF_DIR) / "camera" / f"{n}.yaml").read_text()
+        assert text.startswith("#") and any(w in text for w in ("calibration", "specification", "datasheet")), n
+        cam = resolve_camera({}, n)
+        assert (cam["width"], cam["height"]) == (w, h)
+        Camera.from_dict(cam)
+    with pytest.raises(InferError, match="not a preset"):
+        resolve_camera({}, "kinect_v9")
+    with pytest.raises(InferError, match="fx"):
+        resolve_camera({}, "kinect_v1", {"fx": -1.0})
+
+
+def test_infer_at_another_camera(setup, tmp_path, capsys):
+    _, ts, _, _ = setup
+    cam = {"width": 640, "height": 480, "fx": 594.21, "fy": 591.04, "cx": 339.31, "cy": 242.74, "near": 0.5,
+           "far": 4.5}
+    d = sample_frames(cam, 2, seed=5).numpy()
+    inp = tmp_path / "v1"
+    inp.mkdir()
+    np.save(inp / "a.npy", np.where(d[0] < 50, d[0], 0).astype(np.float32))
+    # at the model's own camera the frame size is refused
+    code, _, err = run([f"model={ts}", f"input={inp}", f"out={tmp_path / 'o0'}"], capsys)
+    assert code == 2 and "error:" in err
+    outs = []
+    for args in (["camera=kinect_v1"], ["camera.width=640", "camera.height=480", "camera.fx=594.21",
+                                        "camera.fy=591.04", "camera.cx=339.31", "camera.cy=242.74"]):
+        out = tmp_path / f"o{len(outs) + 1}"
+        code, _, err = run([f"model={ts}", f"input={inp}", f"out={out}"] + args, capsys)
+        assert code == 0, err
+        doc = json.loads((out / "joints.json").read_text())
+        assert doc["camera"]["width"] == 640 and doc["frames"][0]["person"] is True
+        outs.append(np.asarray(doc["frames"][0]["joints"]))
+    assert np.array_equal(outs[0], outs[1])
+    # the eager model at that camera gives the same joints
+    m = synthetic_model(1, 2, 1, n_trees=3, max_depth=6, n_features=32, n_samples=300, seed=11)
+    m.set_camera(cam["fx"], cam["fy"], cam["cx"], cam["cy"], 480, 640)
+    with torch.no_grad():
+        _, J = m(torch.from_numpy(np.where(d[0] < 50, d[0], 100.0).astype(np.float32)).unsqueeze(0))
+    assert np.abs(outs[0] - J[0].numpy()).max() < 1e-4
+    code, _, err = run([f"model={ts}", f"input={inp}", f"out={tmp_path / 'o9'}", "camera=nope"], capsys)
+    assert code == 2 and "not a preset" in err
+
+
+def test_empty_nan_inf_zero_and_centimetre_frames_say_person_false(setup, tmp_path, capsys):
+    _, ts, _, d = setup
+    inp = tmp_path / "bad"
+    inp.mkdir()
+    H, W = d[0].shape
+    np.save(inp / "a_zero.npy", np.zeros((H, W), np.float32))
+    np.save(inp / "b_nan.npy", np.full((H, W), np.nan, np.float32))
+    np.save(inp / "c_inf.npy", np.full((H, W), np.inf, np.float32))
+    np.save(inp / "d_background.npy", np.full((H, W), 100.0, np.float32))
+    out = tmp_path / "out"
+    code, _, err = run([f"model={ts}", f"input={inp}", f"out={out}"], capsys)
+    assert code == 0, err
+    frames = json.loads((out / "joints.json").read_text())["frames"]
+    assert len(frames) == 4 and all(f["person"] is False and "joints" not in f for f in frames)
+    # centimetres given as metres: refused by the reader, or no person
+    np.save(inp / "e_cm.npy", np.where(d[0] < 50, d[0] * 100.0, 0).astype(np.float32))
+    code, _, err = run([f"model={ts}", f"input={inp / 'e_cm.npy'}", f"out={tmp_path / 'cm'}", "units=m"], capsys)
+    if code == 0:
+        assert json.loads((tmp_path / "cm" / "joints.json").read_text())["frames"][0]["person"] is False
+    else:
+        assert code == 2 and "error:" in err
