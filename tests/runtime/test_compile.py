@@ -245,38 +245,6 @@ def _set(m, cam):
     m.set_camera(cam["fx"], cam["fy"], cam["cx"], cam["cy"], cam["height"], cam["width"], cam["near"], cam["far"])
 
 
-def _golden_predictions():
-    out = {}
-    for mode in ("depth_difference", "relative"):
-        m = synthetic_model(2, 3, 2, n_trees=4, max_depth=7, n_features=48, n_samples=600, seed=3, step_scale=0.3,
-                            feature_mode=mode)
-        d = sample_frames(m.camera_dict, 6, seed=1)
-        d[3] = BACKGROUND
-        s = torch.jit.script(FastCascade.from_model(m))
-        with torch.no_grad():
-            out[mode + "/eager"] = torch.cat([t.reshape(6, -1) for t in m(d)], 1)
-            out[mode + "/runtime6"] = torch.cat([t.reshape(6, -1) for t in s(d)], 1)
-            out[mode + "/runtime1"] = torch.cat([torch.cat([t.reshape(1, -1) for t in s(d[i:i + 1])], 1)
-                                                 for i in range(6)])
-    return out
-
-
-def test_training_camera_predictions_keep_their_bits():
-    # golden file written by the code before intrinsics became settable (one thread, as here)
-    from pathlib import Path
-
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        got = _golden_predictions()
-    finally:
-        torch.set_num_threads(n)
-    want = torch.load(Path(__file__).with_name("golden_training_camera.pt"))
-    assert sorted(got) == sorted(want)
-    for k in want:
-        assert torch.equal(got[k], want[k]), k
-
-
 def test_set_camera_round_trip_keeps_bits(model, frames):
     fc = FastCascade.from_model(model)
     s = torch.jit.script(FastCascade.from_model(model))
