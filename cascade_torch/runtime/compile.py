@@ -234,7 +234,6 @@ class FastStage(nn.Module):
 
     kind: int
     n_nodes: int
-    n_steps: int
     height: int
     width: int
     n_trees: int
@@ -263,7 +262,6 @@ class FastStage(nn.Module):
         self.height, self.width = int(height), int(width)
         self.small_batch = int(small_batch)
         self.n_nodes = int(fk["n_nodes"])
-        self.n_steps = int(fk["n_steps"])
         self.register_buffer("node_dof", fk["node_dof"])
         # batch 1: (n_nodes, 4, 4) transforms from a row-vector product; larger batches:
         # (n_nodes, 3, 4, B) affine rows from a column product
@@ -470,7 +468,6 @@ class FastCascade(nn.Module):
     n_bones: int
     n_joints: int
     fk_nodes: int
-    fk_steps: int
     dof_names: List[str]
     joint_names: List[str]
     bone_names: List[str]
@@ -495,7 +492,6 @@ class FastCascade(nn.Module):
         self.n_bones = 24
         self.n_joints = 24
         self.fk_nodes = 0
-        self.fk_steps = 0
         self.fk_anc = []
         self.background = float(BACKGROUND)
         self.dof_names = []
@@ -554,7 +550,7 @@ class FastCascade(nn.Module):
         K4 = torch.tensor([[fx, 0.0, cx, 0.0], [0.0, fy, cy, 0.0], [0.0, 0.0, 1.0, 0.0]])
         full = fk_plan(skel, list(range(self.n_joints)))
         check_fk_plan(skel, full, list(range(self.n_joints)))
-        self.fk_nodes, self.fk_steps = full["n_nodes"], full["n_steps"]
+        self.fk_nodes = full["n_nodes"]
         self.register_buffer("fk_node_dof", full["node_dof"])
         self.register_buffer("fk_am_row", full["am_col"].reshape(1, -1).contiguous())
         self.register_buffer("fk_bigm", full["bigm"])
