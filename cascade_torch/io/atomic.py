@@ -11,7 +11,7 @@ import os
 import re
 import shutil
 from pathlib import Path
-from typing import Any, Callable, List, Union
+from typing import Any, Callable, Dict, List, Tuple, Union
 
 PathLike = Union[str, "os.PathLike[str]"]
 TMP_SUFFIX = ".tmp"
@@ -72,6 +72,36 @@ def clean_stale(folder: PathLike, name: Union[str, None] = None) -> List[Path]:
     return removed
 
 
+# folder -> {target name: [(leftover, pid)]}: each folder is listed once per process, so a writer
+# of many files into one folder (infer's overlays, one per frame) does not list it per file.
+_LEFTOVERS: Dict[str, Dict[str, List[Tuple[Path, int]]]] = {}
+
+
+def _remove_dead_leftovers(folder: Path, name: str) -> None:
+    """Remove the `.NAME.PID.tmp` files that dead processes left for target `name` in `folder`."""
+    key = os.path.abspath(folder)
+    index = _LEFTOVERS.get(key)
+    if index is None:
+        index = {}
+        try:
+            entries = list(Path(folder).iterdir())
+        except OSError:
+            entries = []
+        for e in entries:
+            m = _TMP_RE.match(e.name)
+            if m is not None:
+                index.setdefault(m.group("name"), []).append((e, int(m.group("pid"))))
+        _LEFTOVERS[key] = index
+    for e, pid in index.pop(name, []):
+        if pid_alive(pid):
+            continue
+        try:
+            e.unlink()
+            log.info("removed %s, left by process %s that no longer runs", e, pid)
+        except OSError:  # removed meanwhile by another cleaner, or not ours to remove
+            pass
+
+
 def temporary_name(path: PathLike) -> Path:
     """The hidden name `path` is written under before the rename: `.NAME.PID.tmp`."""
     p = Path(path)
@@ -87,7 +117,7 @@ def atomic_write(path: PathLike, write: Callable[[str], None]) -> None:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    clean_stale(path.parent, path.name)  # leftovers of an earlier writer of this file that was killed
+    _remove_dead_leftovers(path.parent, path.name)  # of an earlier writer of this file that was killed
     tmp = temporary_name(path)
     try:
         write(str(tmp))
