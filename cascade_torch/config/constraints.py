@@ -22,7 +22,7 @@ from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple, Unio
 import torch
 
 from ..model.features import FEATURE_MODES
-from ..model.objectives import FEATURE_FRAMES, GN_PRIORS, OBJECTIVES, PRECONDITIONERS, TARGETS
+from ..model.objectives import FEATURE_FRAMES, GN_PRIORS, JOINT_TARGETS, OBJECTIVES, PRECONDITIONERS, TARGETS
 
 __all__ = [
     "ConfigError", "Int", "Real", "Options", "Boolean", "Pair", "Triple", "Text", "Mapping_", "Constraint",
@@ -177,6 +177,20 @@ class Triple:
 
 
 @dataclass(frozen=True)
+class Numbers:
+    """A list of numbers (possibly empty), each accepted by `item`."""
+
+    item: Real
+
+    def accepts(self, v: Any) -> bool:
+        return (not isinstance(v, (str, bytes)) and hasattr(v, "__len__")
+                and all(self.item.accepts(x) for x in v))
+
+    def describe(self) -> str:
+        return f"a list of numbers, each {self.item.describe().replace('a number ', '')}"
+
+
+@dataclass(frozen=True)
 class Text:
     """A non-empty string; `what` says what it names."""
 
@@ -202,7 +216,7 @@ class Mapping_:
         return self.what
 
 
-Form = Union[Int, Real, Options, Boolean, Pair, Triple, Text, Mapping_, None]
+Form = Union[Int, Real, Options, Boolean, Pair, Triple, Numbers, Text, Mapping_, None]
 Constraint = Tuple[Form, ...]
 ErrorFactory = Callable[[str, str], Exception]
 
@@ -278,6 +292,7 @@ SPLITS: Tuple[str, ...] = ("train", "val", "test")
 INIT_POSES: Tuple[str, ...] = ("a_pose", "mean", "perturbed")
 TARGET_WEIGHTS: Tuple[str, ...] = ("none", "joint_metric")
 STATE_UPDATES: Tuple[str, ...] = ("in_sample", "oob")
+LEAF_FITS: Tuple[str, ...] = ("target", "joint")
 LINE_SEARCH_LOSSES: Tuple[str, ...] = ("full", "stage")
 
 SEED_31 = Int(0, 2**31 - 1)  # the dataset builder's seeds; the top-level `seed` of every command
@@ -292,8 +307,10 @@ CASCADE: Dict[str, Constraint] = {
     "root_stages": (Int(0),),
     "torso_stages": (Int(0),),
     "limb_stages": (Int(0),),
+    "body_stages": (Int(0),),
     "n_features": (Int(1),),
     "probe_radius": (Real(0.0, 5.0, "right", unit=" metres"),),
+    "limb_probe_scale": (Numbers(Real(0.0, 20.0, "neither")),),
     "unary_fraction": (UNIT,),
     "feature_mode": (Options(FEATURE_MODES),),
     "feature_frame": (Options(FEATURE_FRAMES),),
@@ -318,6 +335,9 @@ CASCADE: Dict[str, Constraint] = {
     "init_noise": (Triple(NON_NEGATIVE, " (root metres, root radians, joint radians)"),),
     "target_weight": (Options(TARGET_WEIGHTS),),
     "state_update": (Options(STATE_UPDATES),),
+    "group_joints": (Options(JOINT_TARGETS),),
+    "leaf_fit": (Options(LEAF_FITS),),
+    "leaf_iters": (Int(1),),
     "seed": (SEED_32,),
 }
 """`model.cascade` / `CascadeConfig`."""
@@ -417,10 +437,10 @@ BODY_PARTS: Dict[str, Constraint] = {
 # ------------------------------------------------------------------- cross-key rules
 def cascade_rules(values: Any, prefix: str = "", error: ErrorFactory = ConfigError) -> None:
     """At least one stage in total (checked when the three counts are valid integers)."""
-    counts = [lookup(values, k, None) for k in ("root_stages", "torso_stages", "limb_stages")]
+    counts = [lookup(values, k, 0) for k in ("root_stages", "torso_stages", "limb_stages", "body_stages")]
     if all(_is_int(c) for c in counts) and sum(counts) == 0:
         raise error(f"{prefix}.root_stages" if prefix else "root_stages",
-                    "root_stages + torso_stages + limb_stages must be >= 1, got 0")
+                    "root_stages + torso_stages + limb_stages + body_stages must be >= 1, got 0")
 
 
 def forest_rules(values: Any, prefix: str = "", error: ErrorFactory = ConfigError) -> None:

@@ -49,6 +49,7 @@ __all__ = [
     "ForestLearner",
     "fit_forest",
     "oob_predictions",
+    "inbag_counts",
     "floor_to_float32",
     "block_leaf_ids_matmul",
     "block_leaf_ids_walk",
@@ -293,6 +294,19 @@ class FlatForest(nn.Module):
             self.leaf_value.mul_(scale.to(self.leaf_value.dtype)[None, :])
         return self
 
+    @torch.jit.unused
+    def set_leaf_values_(self, values: Tensor) -> "FlatForest":
+        """Replace every leaf's value in place (leaves refitted on the forest's partition).
+
+        Args:
+            values: (n_leaves, D) in the rows of ``leaf_ids``.
+        """
+        if tuple(values.shape) != tuple(self.leaf_value.shape):
+            raise ValueError(f"leaf values: expected shape {tuple(self.leaf_value.shape)}, got {tuple(values.shape)}")
+        with torch.no_grad():
+            self.leaf_value.copy_(values.to(self.leaf_value.dtype))
+        return self
+
     def leaf_ids(self, x: Tensor) -> Tensor:
         """Row of ``leaf_value`` reached in every tree.
 
@@ -420,6 +434,7 @@ def fit_forest(
     leaf_dtype: Union[torch.dtype, str] = torch.float32,
     block_depth: Optional[int] = None,
     return_oob: bool = False,
+    return_inbag: bool = False,
 ) -> Union[FlatForest, Tuple[FlatForest, Tensor]]:
     """Fit scikit-learn's multi-output forest and convert it to a ``FlatForest``.
 
@@ -447,10 +462,13 @@ def fit_forest(
         block_depth: see ``FlatForest``.
         return_oob: also return the out-of-bag predictions of the training rows
             (``oob_predictions``); needs bootstrap.
+        return_inbag: instead, return how often each tree drew each row (``inbag_counts``):
+            the partition's sample weights, for leaves refitted on it.
 
     Returns:
         The fitted FlatForest (``forward`` (B, F) -> (B, D)), and with ``return_oob``
-        the (N, D) float32 out-of-bag predictions.
+        the (N, D) float32 out-of-bag predictions, with ``return_inbag`` the (N, T)
+        int32 in-bag counts.
     """
     params = dict(kind=kind, n_trees=n_trees, max_depth=max_depth, max_features=max_features,
                   min_samples_leaf=min_samples_leaf, bootstrap=bootstrap, max_samples=max_samples, n_jobs=n_jobs,
@@ -484,11 +502,28 @@ def fit_forest(
     )
     est.fit(x, y)
     flat = FlatForest.from_sklearn(est, leaf_dtype=leaf_dtype, block_depth=block_depth)
+    if return_inbag:
+        return flat, torch.from_numpy(inbag_counts(est, x.shape[0]))
     if not return_oob:
         return flat
     if not use_bootstrap:
         raise ForestError(f"out-of-bag predictions need bootstrap=True (kind={kind!r}, bootstrap={bootstrap!r})")
     return flat, torch.from_numpy(oob_predictions(est, x)).float()
+
+
+def inbag_counts(estimator: Any, n: int) -> np.ndarray:
+    """How often each tree's bootstrap drew each of the n training rows (1 everywhere without bootstrap).
+
+    Returns:
+        (n, T) int32: the sample weights scikit-learn fitted each tree with.
+    """
+    T = len(estimator.estimators_)
+    if not estimator.bootstrap:
+        return np.ones((n, T), dtype=np.int32)
+    out = np.zeros((n, T), dtype=np.int32)
+    for t, idx in enumerate(estimator.estimators_samples_):
+        out[:, t] = np.bincount(idx, minlength=n)
+    return out
 
 
 def oob_predictions(estimator: Any, X: np.ndarray) -> np.ndarray:
@@ -564,13 +599,18 @@ class ForestLearner:
         """Like ``fit``, plus the (N, D) out-of-bag predictions of the rows of X (see ``oob_predictions``)."""
         return self._fit(X, Y, seed, True)
 
+    def fit_partition(self, X: Union[np.ndarray, Tensor], Y: Union[np.ndarray, Tensor], seed: Optional[int] = None
+                      ) -> Tuple[FlatForest, Tensor]:
+        """Like ``fit``, plus the (N, T) int32 in-bag counts of each tree (``inbag_counts``)."""
+        return self._fit(X, Y, seed, False, True)
+
     def _fit(self, X: Union[np.ndarray, Tensor], Y: Union[np.ndarray, Tensor], seed: Optional[int],
-             return_oob: bool) -> Any:
+             return_oob: bool, return_inbag: bool = False) -> Any:
         return fit_forest(
             X, Y, kind=self.kind, n_trees=self.n_trees, max_depth=self.max_depth, max_features=self.max_features,
             min_samples_leaf=self.min_samples_leaf, bootstrap=self.bootstrap, max_samples=self.max_samples,
             n_jobs=self.n_jobs, seed=self.seed if seed is None else seed, leaf_dtype=self.leaf_dtype,
-            block_depth=self.block_depth, return_oob=return_oob,
+            block_depth=self.block_depth, return_oob=return_oob, return_inbag=return_inbag,
         )
 
 

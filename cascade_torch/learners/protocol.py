@@ -32,7 +32,8 @@ from torch import Tensor
 from ..ops.trees import TreeArrays
 
 __all__ = ["ForestTables", "LinearTables", "RuntimeTables", "StageRegressor", "Learner", "OOBLearner",
-           "supports_oob", "register_stage_regressor", "stage_regressor_class", "stage_regressor_kinds"]
+           "PartitionLearner", "supports_partition", "supports_oob", "register_stage_regressor",
+           "stage_regressor_class", "stage_regressor_kinds"]
 
 ArrayLike = Union[np.ndarray, Tensor]
 
@@ -112,6 +113,23 @@ class OOBLearner(Learner, Protocol):
     def fit_oob(self, X: ArrayLike, Y: ArrayLike, seed: int) -> Tuple[StageRegressor, Tensor]:
         """Like ``fit``, plus (N, D) float32 predictions of each row by the members that did not see it."""
         ...
+
+
+@runtime_checkable
+class PartitionLearner(Learner, Protocol):
+    """A learner whose fitted regressor is a partition with leaf values (a forest): it says
+    which rows each member drew, and the regressor takes new leaf values
+    (``leaf_ids(x) -> (B * T,)``, ``set_leaf_values_(values)``), so the cascade can refit
+    the leaves on its own loss (``model.leaves``)."""
+
+    def fit_partition(self, X: ArrayLike, Y: ArrayLike, seed: int) -> Tuple[StageRegressor, Tensor]:
+        """Like ``fit``, plus (N, T) int32 counts of how often member t drew row i."""
+        ...
+
+
+def supports_partition(learner: Any) -> bool:
+    """Whether ``learner`` implements ``fit_partition`` (``PartitionLearner``)."""
+    return callable(getattr(learner, "fit_partition", None))
 
 
 def supports_oob(learner: Any) -> bool:

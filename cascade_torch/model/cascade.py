@@ -54,7 +54,13 @@ from ..data.dataset import DepthDataset
 from ..evaluation.metrics import exact_mean, group_errors_cm
 from ..io.checkpoint import CheckpointError
 from ..io.integrity import tensors_sha256
-from ..learners.protocol import Learner, stage_regressor_class, stage_regressor_kinds, supports_oob
+from ..learners.protocol import (
+    Learner,
+    stage_regressor_class,
+    stage_regressor_kinds,
+    supports_oob,
+    supports_partition,
+)
 from ..ops.foreground import foreground_points as grid_foreground_points
 from ..ops.foreground import grid_rays, mean_shift, person_found
 from ..ops.probes import features_from_image, probe_matrix
@@ -62,14 +68,17 @@ from ..skeleton.definition import Skeleton
 from .features import FEATURE_MODES, FeatureSpec, _intrinsics, compute_features, sample_features
 from .inputs import check_camera, check_inputs
 from .init import DEFAULT_ROOT, fit_root_offset, foreground_points, pose_from_mode, root_mode
+from .leaves import joint_space_leaves, partition_predictions
 from .objectives import (
     FEATURE_FRAMES,
     OBJECTIVES,
     Objective,
+    PoseGradient,
     line_search,
     make_objective,
     root_feature_frames,
     root_frame_from_joints,
+    stage_truth_joints,
     step_loss,
 )
 
@@ -87,6 +96,11 @@ HEADER_V1_MIGRATION: Dict[str, Any] = {
     "config.feature_frame": "joint",  # files from before feature_frame: probes follow their joint
     "stages.feature_mode": "depth_difference",  # files from before feature_mode: Eq. 6 features
     "stages.feature_clip": 0.5,  # files from before feature_clip
+    "config.body_stages": 0,  # files from before whole-body stages
+    "config.leaf_fit": "target",  # files from before joint-space leaves
+    "config.leaf_iters": 1,
+    "config.limb_probe_scale": [],
+    "config.group_joints": "moved",  # files from before per-round limb probe radii
 }
 _INIT_KEYS: Dict[str, str] = {"bandwidth": "init_bandwidth", "iters": "init_iters", "stride": "init_stride",
                               "n_points": "init_points"}
@@ -125,8 +139,13 @@ class CascadeConfig:
     Attributes:
         objective: "pose_gradient" (paper), "joint_position" or "euler".
         root_stages, torso_stages, limb_stages: stage counts (paper: 5, 10, 5 per limb).
+        body_stages: whole-body refinement stages after the limbs, each over all 38 DOF
+            (not in the paper; 0 = its cascade).
         n_features: features sampled per stage.
         probe_radius: the limbs' probe-ball radius of Eq. 8, metres.
+        limb_probe_scale: factors on `probe_radius` for the limb stages of the first
+            rounds (the last factor for later rounds; empty = 1): a limb starts at the
+            mean pose, and probes around a hanging arm cannot see a raised one.
         unary_fraction: share of unary (i = j) features.
         feature_mode: "depth_difference" (Eq. 6) or "relative" (features.combine_probes).
         feature_frame: what turns a probe's canonical offset into the camera frame for the
@@ -175,6 +194,14 @@ class CascadeConfig:
             nearly reproduce their training targets, so in-sample updates leave the
             training poses far closer to the truth than test poses at the same stage,
             and every later stage learns from residuals it will never meet at test time.
+        group_joints: joint_position only: what a stage of a group regresses, "moved"
+            (every joint its DOF move: root and torso stages move the whole body) or "own"
+            (the joints the group sets directly, the angle objectives' hierarchy).
+        leaf_fit: "target" (each leaf holds the mean stage target of its frames, what the
+            learner fits) or "joint" (angle objectives with a forest: each leaf's value is
+            refitted as the damped Gauss-Newton step that lowers its frames' joint error
+            together, on the forest's own partition, `model.leaves`).
+        leaf_iters: Gauss-Newton re-linearisations of leaf_fit="joint".
         seed: seeds every stage's feature sampling, subsampling and learner.
     """
 
@@ -182,8 +209,10 @@ class CascadeConfig:
     root_stages: int = _default("root_stages")
     torso_stages: int = _default("torso_stages")
     limb_stages: int = _default("limb_stages")
+    body_stages: int = _default("body_stages")
     n_features: int = _default("n_features")
     probe_radius: float = _default("probe_radius")
+    limb_probe_scale: Tuple[float, ...] = _default("limb_probe_scale")
     unary_fraction: float = _default("unary_fraction")
     feature_mode: str = _default("feature_mode")
     feature_frame: str = _default("feature_frame")
@@ -208,11 +237,16 @@ class CascadeConfig:
     init_noise: Tuple[float, float, float] = _default("init_noise")
     target_weight: str = _default("target_weight")
     state_update: str = _default("state_update")
+    group_joints: str = _default("group_joints")
+    leaf_fit: str = _default("leaf_fit")
+    leaf_iters: int = _default("leaf_iters")
     seed: int = _default("seed")
 
     def __post_init__(self) -> None:
         if not isinstance(self.init_noise, (str, bytes)) and hasattr(self.init_noise, "__iter__"):
             self.init_noise = tuple(self.init_noise)  # a Hydra ListConfig or a JSON list
+        if not isinstance(self.limb_probe_scale, (str, bytes)) and hasattr(self.limb_probe_scale, "__iter__"):
+            self.limb_probe_scale = tuple(float(v) for v in self.limb_probe_scale)
         self.validate()
 
     def validate(self) -> None:
@@ -224,7 +258,16 @@ class CascadeConfig:
     def stage_groups(self) -> List[str]:
         """Group of every stage in Algorithm 2's order; limbs interleaved per round."""
         return (["root"] * self.root_stages + ["torso"] * self.torso_stages
-                + [g for _ in range(self.limb_stages) for g in LIMB_GROUPS])
+                + [g for _ in range(self.limb_stages) for g in LIMB_GROUPS] + ["body"] * self.body_stages)
+
+    def stage_probe_radius(self, stage: int) -> float:
+        """Eq. 8's criterion radius of stage `stage` (0-based): `probe_radius`, times the
+        `limb_probe_scale` entry of the stage's limb round (the last entry for later rounds)."""
+        groups = self.stage_groups()
+        if groups[stage] not in LIMB_GROUPS or not self.limb_probe_scale:
+            return self.probe_radius
+        rnd = groups[: stage].count(groups[stage])
+        return self.probe_radius * float(self.limb_probe_scale[min(rnd, len(self.limb_probe_scale) - 1)])
 
     def to_dict(self) -> Dict[str, Any]:
         return dataclasses.asdict(self)
@@ -795,7 +838,7 @@ class CascadeFitter:
         self.learner = learner
         self.skeleton = skeleton if skeleton is not None else Skeleton.default()
         self.objective = make_objective(cfg.objective, self.skeleton, cfg.precondition, cfg.target, cfg.gn_damping,
-                                        cfg.gn_iters, cfg.gn_prior, cfg.feature_frame)
+                                        cfg.gn_iters, cfg.gn_prior, cfg.feature_frame, cfg.group_joints)
         self.train = _as_frameset(train)
         self.val = _as_frameset(val)
         if self.train is None or len(self.train) == 0:
@@ -880,6 +923,30 @@ class CascadeFitter:
         scale = self.objective.jacobi_scale(tr.state[rows], tr.frames.bones[rows], dims)
         return scale.sqrt().clamp_min(1e-6).float()
 
+    def _joint_space_leaves(self, reg: nn.Module, X: Tensor, tr: _Track, dims: Tensor, rows: Optional[Tensor],
+                            inbag: Tensor) -> Optional[Tensor]:
+        """leaf_fit="joint": refit `reg`'s leaves in joint space (`model.leaves`) in place.
+
+        Returns:
+            (N', D) out-of-bag predictions of the fitted rows (`rows`, or all) for
+            state_update="oob", else None.
+        """
+        cfg, obj = self.cfg, self.objective
+        Xf = X if rows is None else X[rows]
+        with torch.no_grad():
+            leaf = reg.leaf_ids(Xf).view(Xf.shape[0], -1)
+        sel = slice(None) if rows is None else rows
+        state, star = tr.state[sel], tr.star[sel]
+        bones = tr.frames.bones if tr.frames.bones.dim() == 1 else tr.frames.bones[sel]
+        gt = (obj.target_joints(state, star, bones, dims, tr.gt[sel]) if isinstance(obj, PoseGradient)
+              else stage_truth_joints(self.skeleton, state, star, bones, dims))
+        values = joint_space_leaves(obj, state, gt, bones, dims, leaf, inbag, reg.leaf_value, cfg.leaf_iters,
+                                    cfg.gn_damping)
+        reg.set_leaf_values_(values)
+        if cfg.state_update != "oob":
+            return None
+        return partition_predictions(reg.leaf_value, leaf, inbag)
+
     # -------------------------------------------------------------------- fit
     def fit_stage(self) -> Dict[str, Any]:
         """Fit the next stage and move the states; returns its logs.
@@ -901,7 +968,8 @@ class CascadeFitter:
         times["targets"] = time.perf_counter() - t
         t = time.perf_counter()
         gen = torch.Generator().manual_seed(derived_seed(cfg.seed, h, "features"))
-        spec = sample_features(self.skeleton, group, cfg.n_features, cfg.probe_radius, cfg.unary_fraction, gen)
+        spec = sample_features(self.skeleton, group, cfg.n_features, cfg.stage_probe_radius(h), cfg.unary_fraction,
+                               gen)
         X = stage_features(obj, spec, tr.state, tr.frames.bones, tr.frames.depth, self.camera,
                            mode=cfg.feature_mode, clip=cfg.feature_clip)
         times["features"] = time.perf_counter() - t
@@ -917,7 +985,14 @@ class CascadeFitter:
             Yf = Yf * weight
         seed = derived_seed(cfg.seed, h, "learner")
         oob: Optional[Tensor] = None
-        if cfg.state_update == "oob":
+        inbag: Optional[Tensor] = None
+        if cfg.leaf_fit == "joint":
+            if not obj.state_is_q or not supports_partition(self.learner):
+                raise ValueError(f"CascadeConfig.leaf_fit='joint' needs an angle objective and a forest learner "
+                                 f"(fit_partition); got objective {obj.name!r} and {type(self.learner).__name__}: "
+                                 f"set model.cascade.leaf_fit=target")
+            reg, inbag = self.learner.fit_partition(Xf, Yf, seed=seed)
+        elif cfg.state_update == "oob":
             if not supports_oob(self.learner):
                 raise ValueError(f"CascadeConfig.state_update='oob' needs a learner with fit_oob (a bootstrap "
                                  f"forest); {type(self.learner).__name__} has none: set state_update='in_sample' "
@@ -933,6 +1008,8 @@ class CascadeFitter:
             reg.scale_outputs_(1.0 / weight)
             if oob is not None:
                 oob = oob / weight
+        if inbag is not None:
+            oob = self._joint_space_leaves(reg, X, tr, dims, rows, inbag)
         reg = _as_restored(reg).eval()
         times["fit"] = time.perf_counter() - t
         t = time.perf_counter()

@@ -37,6 +37,7 @@ PRECONDITIONERS: Tuple[str, ...] = ("none", "jacobi", "gauss_newton")
 TARGETS: Tuple[str, ...] = ("full", "stage")
 GN_PRIORS: Tuple[str, ...] = ("zero", "truth")
 FEATURE_FRAMES: Tuple[str, ...] = ("joint", "root")
+JOINT_TARGETS: Tuple[str, ...] = ("moved", "own")
 
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0  # 0.618...
 
@@ -268,6 +269,42 @@ def joints_moved_by(skeleton: Skeleton, dofs: List[int]) -> List[int]:
     return torch.nonzero(m).flatten().tolist()
 
 
+def damped_step(H: Tensor, g: Tensor, damping: float, prior: Optional[Tensor] = None) -> Tensor:
+    """The damped Gauss-Newton step `argmin_dq |J dq + r|^2 + (dq - prior)^T Lambda (dq - prior)`.
+
+    `Lambda = damping (diag H + GN_FLOOR mean(diag H))`: Marquardt's term scales with each
+    DOF's own curvature, which is ~0 for a DOF the joints cannot see (a head or a straight
+    arm twisting about its own axis); the Levenberg floor keeps those steps ~0 (or at the
+    prior) instead of noise divided by ~0. One formula for the per-frame stage targets and
+    the per-leaf steps of `model.leaves`.
+
+    Args:
+        H: (B, D, D) `J^T J` (summed over the frames of a leaf, for leaves).
+        g: (B, D) `J^T r`, r = current minus target joints.
+        damping: the Levenberg-Marquardt factor (>= 0).
+        prior: (B, D) what the damping pulls the step towards; None = zero.
+
+    Returns:
+        (B, D) float64 step.
+    """
+    H, g = H.double(), g.double()
+    d = torch.diagonal(H, dim1=1, dim2=2)
+    lam = damping * (d + GN_FLOOR * d.mean(1, keepdim=True)) + 1e-12
+    rhs = -g
+    if prior is not None:
+        rhs = rhs + lam * prior.double()
+    return torch.linalg.solve(H + torch.diag_embed(lam), rhs.unsqueeze(-1)).squeeze(-1)
+
+
+def stage_truth_joints(skeleton: Skeleton, state: Tensor, state_star: Tensor, bones: Tensor, dims: Tensor
+                       ) -> Tensor:
+    """Joints (B, J, 3) of the stage's own ground truth `q^{s,*}` (Algorithm 1, line 3): the
+    current pose with the stage's DOF `dims` set to their true values."""
+    local = state.clone()
+    local[:, dims] = state_star[:, dims].to(state.dtype)
+    return skeleton.joints(local, bones)
+
+
 # ----------------------------------------------------------------- objectives
 class Objective:
     """What a stage regresses and how its output updates the state.
@@ -419,26 +456,21 @@ class PoseGradient(Objective):
             r = (J - gt_joints[s: s + chunk]).reshape(J.shape[0], -1, 1).double()
             Js = jac[:, :, dims].double()  # (b, 3J, D)
             H = Js.transpose(1, 2) @ Js
-            d = torch.diagonal(H, dim1=1, dim2=2)
-            # Marquardt's term scales with each DOF's own curvature, which is ~0 for a DOF the
-            # joints cannot see (a head or a straight arm twisting about its own axis): the
-            # Levenberg floor keeps those steps ~0 instead of noise divided by ~0.
-            floor = GN_FLOOR * d.mean(1, keepdim=True)
-            lam = self.damping * (d + floor) + 1e-12
-            rhs = -(Js.transpose(1, 2) @ r)
-            if prior is not None:
-                rhs = rhs + (lam * prior[s: s + chunk].double()).unsqueeze(-1)
-            out[s: s + chunk] = torch.linalg.solve(H + torch.diag_embed(lam), rhs).squeeze(-1).to(state.dtype)
+            g = (Js.transpose(1, 2) @ r).squeeze(-1)
+            p = None if prior is None else prior[s: s + chunk]
+            out[s: s + chunk] = damped_step(H, g, self.damping, p).to(state.dtype)
         return out
+
+    def target_joints(self, state: Tensor, state_star: Tensor, bones: Tensor, dims: Tensor,
+                      gt_joints: Optional[Tensor] = None) -> Tensor:
+        """The joints (B, J, 3) a stage's step aims at: the stage's own ground truth or the full truth."""
+        if self.target_mode == "stage":
+            return stage_truth_joints(self.skeleton, state, state_star, bones, dims)
+        return self.skeleton.joints(state_star, bones) if gt_joints is None else gt_joints
 
     def target(self, state: Tensor, state_star: Tensor, bones: Tensor, dims: Tensor,
                gt_joints: Optional[Tensor] = None) -> Tensor:
-        if self.target_mode == "stage":
-            local = state.clone()
-            local[:, dims] = state_star[:, dims].to(state.dtype)
-            gt = self.skeleton.joints(local, bones)
-        else:
-            gt = self.skeleton.joints(state_star, bones) if gt_joints is None else gt_joints
+        gt = self.target_joints(state, state_star, bones, dims, gt_joints)
         if self.precondition == "gauss_newton":
             # several steps follow the arc of a large rotation instead of its tangent
             total = torch.zeros(state.shape[0], dims.numel(), dtype=state.dtype)
@@ -475,13 +507,27 @@ class EulerResidual(Objective):
 class JointPosition(Objective):
     """Sun et al.'s cascade on joint positions: no kinematic model.
 
-    The state is `(B, J, 3)` joint positions; a stage of `group` regresses
-    `J* - J` on the joints that the group's DOF move in the kinematic model, so the
-    two models split the body the same way.
+    The state is `(B, J, 3)` joint positions; a stage of `group` regresses `J* - J` on
+    the joints of `group_joints`:
+
+    - "moved" (the default): every joint that the group's DOF move in the kinematic
+      model, so the root and torso stages move every joint of the body (after one root
+      stage a perfect learner leaves no error at all);
+    - "own": only the joints the group's DOF set directly (`group_joints` of the
+      skeleton and their children, the joints each group is judged on), the same
+      hierarchy and budget as the angle objectives: the root stages place the pelvis,
+      spine and hips, the torso stages the spine, head and shoulders, a limb stage its
+      own limb.
     """
 
     name = "joint_position"
     state_is_q = False
+
+    def __init__(self, skeleton: Skeleton, group_joints: str = "moved") -> None:
+        super().__init__(skeleton)
+        if group_joints not in JOINT_TARGETS:
+            raise ValueError(f"group_joints must be one of {JOINT_TARGETS}, got {group_joints!r}")
+        self.group_joints = group_joints
 
     def init_state(self, q0: Tensor, bones: Tensor) -> Tensor:
         return self.skeleton.joints(q0, bones)
@@ -497,7 +543,13 @@ class JointPosition(Objective):
         return R.unsqueeze(1).expand(-1, state.shape[1], -1, -1), state
 
     def dims(self, group: str) -> List[int]:
-        js = joints_moved_by(self.skeleton, super().dims(group))
+        dofs = super().dims(group)
+        if self.group_joints == "own":
+            own = set(self.skeleton.group_joints[group])
+            parents = self.skeleton.parents.tolist()
+            js = sorted(own | {c for c, p in enumerate(parents) if p in own})
+        else:
+            js = joints_moved_by(self.skeleton, dofs)
         return [3 * j + c for j in js for c in range(3)]
 
     def target(self, state: Tensor, state_star: Tensor, bones: Tensor, dims: Tensor,
@@ -508,16 +560,17 @@ class JointPosition(Objective):
 
 def make_objective(name: str, skeleton: Skeleton, precondition: str = "none", target: str = "full",
                    damping: float = 0.1, gn_iters: int = 1, gn_prior: str = "zero",
-                   feature_frame: str = "joint") -> Objective:
+                   feature_frame: str = "joint", group_joints: str = "moved") -> Objective:
     """The objective called `name` (one of `OBJECTIVES`); `precondition`, `target`,
     `damping`, `gn_iters` and `gn_prior` apply to pose_gradient, `feature_frame` to the
-    angle objectives (joint_position always indexes by the root-aligned frame)."""
+    angle objectives (joint_position always indexes by the root-aligned frame),
+    `group_joints` to joint_position."""
     if name == "pose_gradient":
         return PoseGradient(skeleton, precondition, target, damping, gn_iters, gn_prior, feature_frame)
     if name == "euler":
         return EulerResidual(skeleton, feature_frame)
     if name == "joint_position":
-        return JointPosition(skeleton)
+        return JointPosition(skeleton, group_joints)
     raise ValueError(f"unknown objective {name!r}; expected one of {list(OBJECTIVES)}")
 
 

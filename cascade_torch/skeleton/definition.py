@@ -129,6 +129,8 @@ GROUPS: Dict[str, List[int]] = {
     "right_arm": [19, 20, 21, 23],
     "left_leg": [24, 25, 26, 30, 32, 33, 34],
     "right_leg": [27, 28, 29, 31, 35, 36, 37],
+    # whole-body refinement stages (after the limbs): every DOF at once
+    "body": list(range(0, 38)),
 }
 # Joints whose frames a stage group moves directly (features are indexed on these).
 GROUP_JOINTS: Dict[str, List[str]] = {
@@ -138,6 +140,8 @@ GROUP_JOINTS: Dict[str, List[str]] = {
     "right_arm": ["rhumerus", "rradius", "rhand"],
     "left_leg": ["lfemur", "ltibia", "lfoot", "ltoes"],
     "right_leg": ["rfemur", "rtibia", "rfoot", "rtoes"],
+    "body": ["root", "upperback", "head", "lclavicle", "rclavicle", "lhumerus", "rhumerus", "lradius", "rradius",
+             "lhand", "rhand", "lfemur", "rfemur", "ltibia", "rtibia", "lfoot", "rfoot", "ltoes", "rtoes"],
 }
 
 

@@ -17,7 +17,7 @@ from torch import Tensor
 
 from ..evaluation.scoring import evaluate_model, overlay_grid, thresholds_from
 from ..io.atomic import PathLike
-from ..learners.protocol import Learner, OOBLearner, StageRegressor, supports_oob
+from ..learners.protocol import Learner, OOBLearner, StageRegressor, supports_oob, supports_partition
 
 log = logging.getLogger(__name__)
 
@@ -170,7 +170,7 @@ class _ReportingLearner:
 
     def __new__(cls, learner: Learner, report: Callable[[str, int, int], None]) -> "_ReportingLearner":
         if cls is _ReportingLearner and supports_oob(learner):
-            cls = _ReportingOOBLearner
+            cls = _ReportingPartitionLearner if supports_partition(learner) else _ReportingOOBLearner
         return super().__new__(cls)
 
     def __init__(self, learner: Learner, report: Callable[[str, int, int], None]) -> None:
@@ -194,6 +194,15 @@ class _ReportingOOBLearner(_ReportingLearner):
 
     def fit_oob(self, X: Tensor, Y: Tensor, seed: int = 0) -> Tuple[StageRegressor, Tensor]:
         return self._reported(lambda: self.learner.fit_oob(X, Y, seed=seed), X, Y)
+
+
+class _ReportingPartitionLearner(_ReportingOOBLearner):
+    """`_ReportingLearner` of an `OOBLearner` that is also a `PartitionLearner` (a forest)."""
+
+    learner: Any
+
+    def fit_partition(self, X: Tensor, Y: Tensor, seed: int = 0) -> Tuple[StageRegressor, Tensor]:
+        return self._reported(lambda: self.learner.fit_partition(X, Y, seed=seed), X, Y)
 
 
 def normalise_stage_logs(logs: Mapping[str, Any]) -> Dict[str, Any]:

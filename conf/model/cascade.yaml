@@ -14,6 +14,10 @@ cascade:
   n_features: 400
   # The limbs' probe-ball radius of Eq. 8, metres (paper: 100 mm); root and torso scale it up.
   probe_radius: 0.1
+  # Factors on probe_radius for the limb stages of the first rounds (the last one for
+  # later rounds; [] = 1 everywhere, the paper): limbs start at the mean pose, and probes
+  # around a hanging arm never see a raised one.
+  limb_probe_scale: []
   # How a probe's canonical offset reaches the camera frame (angle objectives): "joint"
   # (the joint's world transform, Eq. 7) or "root" (the root's rotation at the joint's
   # position, as joint_position's root-aligned frame). Measured on +exp=mocap2v
@@ -21,6 +25,10 @@ cascade:
   # validation error after 29 of 35 stages.
   feature_frame: joint
   unary_fraction: 0.5
+  # joint_position only: the joints a stage regresses: "moved" (every joint its group's
+  # DOF move, so root and torso stages move the whole body) or "own" (only the joints
+  # the group sets directly: the angle objectives' hierarchy and budget).
+  group_joints: moved
   # Probe depth relative to the probe ("relative", model.features.combine_probes) or the
   # paper's difference of two probe depths ("depth_difference", Eq. 6); relative features
   # are clamped to +-feature_clip metres.
@@ -50,6 +58,12 @@ cascade:
   # (16 trees of depth 12): 8.7 -> 5.7 cm validation error (euler). Small forests of
   # few trees (exp/quick) do better in_sample: their out-of-bag means are too noisy.
   state_update: oob
+  # "target": each forest leaf holds the mean stage target of its frames (what the forest
+  # fits); "joint": each leaf is refitted as the damped Gauss-Newton step that lowers its
+  # frames' joint error together (Newton boosting leaves on the forest's partition,
+  # cascade_torch/model/leaves.py; angle objectives with a forest), leaf_iters times.
+  leaf_fit: target
+  leaf_iters: 2
   # Frames the learner is fitted on per stage (seeded subset; line search uses all); null = all.
   max_train_samples: null
   line_search_beta0: 1.0

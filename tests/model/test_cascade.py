@@ -108,7 +108,7 @@ def test_fit_reduces_error_and_loss_never_increases(fitted):
         assert l["loss_after"] <= l["loss_before"]
         assert l["beta"] >= 0.0
         assert set(l["train"]["group_error_cm"]) == {"root", "torso", "left_arm", "right_arm", "left_leg",
-                                                     "right_leg"}
+                                                     "right_leg", "body"}
     final_train = logs[-1]["train"]["mean_joint_error_cm"]
     final_val = logs[-1]["val"]["mean_joint_error_cm"]
     assert final_train < 0.75 * init_train, (init_train, final_train)
@@ -376,3 +376,51 @@ def test_set_camera_runs_the_model_on_another_cameras_frames(fitted, data, tmp_p
     assert model.person(d_other).all() and not model.person(torch.zeros(2, 240, 320)).any()
     with pytest.raises(ValueError, match="fx"):
         model.set_camera(-1.0, 1.0, 1.0, 1.0, 240, 320)
+
+
+def test_joint_space_leaves_body_stages_and_wide_limb_probes(data, tmp_path):
+    """leaf_fit="joint" with out-of-bag updates, a whole-body stage and wider first-round limb
+    probes: the loss stays monotone, bones exact, the saved model predicts the fitter's poses."""
+    train, val = data
+    cfg = _cfg(leaf_fit="joint", state_update="oob", root_stages=1, torso_stages=1, limb_stages=1, body_stages=1,
+               limb_probe_scale=[3.0, 1.0])
+    assert cfg.stage_groups()[-1] == "body"
+    assert cfg.stage_probe_radius(2) == pytest.approx(3.0 * cfg.probe_radius)
+    assert cfg.stage_probe_radius(0) == cfg.probe_radius
+    fitter = CascadeFitter(cfg, _learner(), train, val)
+    logs = [fitter.fit_stage() for _ in range(fitter.n_stages)]
+    for l in logs:
+        assert l["loss_after"] <= l["loss_before"]
+    assert fitter.model.stages[-1].dofs.numel() == 38
+    model = fitter.model.eval()
+    path = tmp_path / "m.safetensors"
+    model.save(path)
+    loaded = CascadedPoseRegressor.load(path).eval()
+    q0, J0 = model(val.depth, val.bones)
+    q1, J1 = loaded(val.depth, val.bones)
+    assert torch.equal(q0, q1) and torch.equal(J0, J1)
+    assert torch.allclose(J0, fitter.joints("val"), atol=1e-5)
+
+
+def test_joint_space_leaves_need_an_angle_objective_and_a_forest(data):
+    train, _ = data
+    fitter = CascadeFitter(_cfg(leaf_fit="joint", objective="joint_position"), _learner(), train)
+    with pytest.raises(ValueError, match="leaf_fit"):
+        fitter.fit_stage()
+    with pytest.raises(ValueError, match="leaf_fit"):
+        _cfg(leaf_fit="angle")
+    with pytest.raises(ValueError, match="limb_probe_scale"):
+        _cfg(limb_probe_scale=[0.0])
+
+
+def test_joint_position_own_joints_mirror_the_angle_hierarchy(data):
+    train, val = data
+    cfg = _cfg(objective="joint_position", group_joints="own", root_stages=1, torso_stages=1, limb_stages=1)
+    fitter = CascadeFitter(cfg, _learner(), train, val)
+    moved = CascadeFitter(_cfg(objective="joint_position"), _learner(), train, val)
+    assert len(fitter.objective.dims("root")) < len(moved.objective.dims("root"))
+    assert len(fitter.objective.dims("left_arm")) >= len(moved.objective.dims("left_arm"))
+    logs = [fitter.fit_stage() for _ in range(fitter.n_stages)]
+    assert logs[-1]["val"]["mean_joint_error_cm"] < logs[0]["val"]["mean_joint_error_cm"] + 1e-9
+    with pytest.raises(ValueError, match="group_joints"):
+        _cfg(group_joints="all")

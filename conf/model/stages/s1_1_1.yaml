@@ -3,3 +3,4 @@
 root_stages: 1
 torso_stages: 1
 limb_stages: 1
+body_stages: 0

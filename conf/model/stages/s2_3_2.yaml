@@ -3,3 +3,4 @@
 root_stages: 2
 torso_stages: 3
 limb_stages: 2
+body_stages: 0

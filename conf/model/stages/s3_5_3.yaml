@@ -3,3 +3,4 @@
 root_stages: 3
 torso_stages: 5
 limb_stages: 3
+body_stages: 0

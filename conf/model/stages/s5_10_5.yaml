@@ -3,3 +3,4 @@
 root_stages: 5
 torso_stages: 10
 limb_stages: 5
+body_stages: 0

@@ -3,3 +3,4 @@
 root_stages: 8
 torso_stages: 15
 limb_stages: 8
+body_stages: 0
