@@ -20,6 +20,7 @@ joint pair's distance proved to be.
 import math
 from typing import Dict, List, Optional, Tuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -27,7 +28,7 @@ from .. import BACKGROUND
 from .body_parts import BodyPartPoseEstimator, BodyPartsError, synthetic_frames
 from ..skeleton.body import BodySampler
 from ..camera.pinhole import Camera
-from ..skeleton.definition import LENGTH_NAMES, Skeleton
+from ..skeleton.definition import LENGTH_NAMES, Skeleton, tpose_poses
 
 __all__ = [
     "CalibrationError",
@@ -40,9 +41,11 @@ __all__ = [
     "bones_from_joints",
     "calibrate",
     "fit_length_model",
-    "tpose_poses",
     "tpose_frames",
     "length_errors_cm",
+    "fit_height_model",
+    "bones_from_height",
+    "calibrate_from_height",
 ]
 
 
@@ -114,11 +117,18 @@ def foreground_height(depth: Tensor, camera: Camera, quantile: float = 0.0005) -
     Returns:
         (B,) float32 (0 for a frame without foreground).
     """
-    pts, mask = camera.backproject(depth.float())
+    if depth.dim() != 3 or depth.shape[1] != camera.height or depth.shape[2] != camera.width:
+        raise CalibrationError(f"depth must have shape (B, {camera.height}, {camera.width}), got {list(depth.shape)}")
+    d = depth.detach().float().cpu().numpy()
     out = torch.zeros(depth.shape[0])
     qs = torch.tensor([quantile, 1.0 - quantile])
-    for i in range(depth.shape[0]):  # one quantile pair per frame; calibration frames are few
-        y = pts[i][..., 1][mask[i]]
+    # y = z (row - cy) / fy of the pixels `camera.backproject` counts (near <= z <= far), one
+    # frame at a time in numpy: the whole batch's (B, H, W, 3) points are large, and torch
+    # ops on a frame's 10^5 pixels go multi-threaded, which a busy machine slows 100-fold
+    v = (np.arange(camera.height, dtype=np.float32) - np.float32(camera.cy)) / np.float32(camera.fy)
+    for i in range(depth.shape[0]):
+        rows, cols = np.nonzero((d[i] >= camera.near) & (d[i] <= camera.far))
+        y = torch.from_numpy(d[i][rows, cols] * v[rows])
         if y.numel():
             lo, hi = torch.quantile(y, qs)
             out[i] = hi - lo
@@ -291,26 +301,6 @@ def fit_length_model(classifier: BodyPartPoseEstimator, depth: Tensor, bones: Te
     return out.float()
 
 
-def tpose_poses(n: int, generator: Optional[torch.Generator] = None, jitter_deg: float = 3.0,
-                skeleton: Optional[Skeleton] = None) -> Tensor:
-    """T-poses as people perform them: `Skeleton.t_pose()` plus uniform joint-angle jitter.
-
-    Args:
-        n: number of poses. generator: randomness.
-        jitter_deg: half-width of the uniform jitter of every rotational DOF, degrees.
-        skeleton: gives the T-pose and the limits; default skeleton if None.
-
-    Returns:
-        (n, 38) float32, root at the origin, clamped to the joint limits.
-    """
-    sk = skeleton if skeleton is not None else Skeleton.default()
-    q = sk.t_pose().double().unsqueeze(0).repeat(n, 1)
-    u = torch.rand(n, q.shape[1] - 3, generator=generator, dtype=torch.float64) * 2.0 - 1.0
-    q[:, 3:] += math.radians(jitter_deg) * u
-    lim = sk.limits.double()
-    return torch.maximum(torch.minimum(q, lim[:, 1]), lim[:, 0]).float()
-
-
 def tpose_frames(n: int, seed: int, camera: Optional[Camera] = None, sampler: Optional[BodySampler] = None,
                  noise: Optional[torch.nn.Module] = None, jitter_deg: float = 3.0,
                  placement: Optional[Dict] = None) -> Dict[str, Tensor]:
@@ -331,6 +321,94 @@ def tpose_frames(n: int, seed: int, camera: Optional[Camera] = None, sampler: Op
     pl = {"yaw_deg": (-15.0, 15.0), "distance": (2.0, 3.5)}
     pl.update(placement or {})
     return synthetic_frames(n, int(seed), camera=camera, poses=poses, sampler=sampler, noise=noise, placement=pl)
+
+
+def fit_height_model(heights: Tensor, bones: Tensor, ridge: float = 1e-6) -> Tensor:
+    """Least-squares `bone_k ~ a_k h + b_k` of every bone on the measured foreground height.
+
+    The measured height (`foreground_height` of a T-pose frame) is not the standing
+    height: a level camera below the head and above the feet sees neither the head top
+    nor the soles edge-on (Kinect v2 at 0.9 m: 2.7 cm short for the default adult, at
+    1.75 m 4.9 cm), so the scale of the default body is learned from training bodies
+    seen the same way rather than taken as `h / default_height`.
+
+    Args:
+        heights: (S,) measured heights of S >= 2 training subjects, metres.
+        bones: (S, n_bones) their true bones.
+        ridge: relative pull of the slope towards 0 (keeps S = 2 with equal heights defined).
+
+    Returns:
+        (n_bones, 2) float32: slope a and intercept b per bone.
+
+    Raises:
+        CalibrationError: shapes that do not match, fewer than 2 subjects, non-finite values.
+    """
+    h = torch.as_tensor(heights).double().reshape(-1)
+    if bones.dim() != 2 or bones.shape[0] != h.shape[0] or h.shape[0] < 2:
+        raise CalibrationError(f"bones must be ({h.shape[0]}, n_bones) with at least 2 subjects, "
+                               f"got {list(bones.shape)}")
+    if not (bool(torch.isfinite(h).all()) and bool((h > 0).all()) and bool(torch.isfinite(bones).all())):
+        raise CalibrationError("heights must be positive and finite and bones finite")
+    A = torch.stack([h, torch.ones_like(h)], 1)
+    lam = ridge * float((h * h).sum())
+    reg = torch.diag(torch.tensor([lam, 0.0], dtype=torch.float64))
+    sol = torch.linalg.solve(A.t() @ A + reg, A.t() @ bones.double())  # (2, n_bones)
+    return sol.t().contiguous().float()
+
+
+def bones_from_height(height: Tensor, skeleton: Skeleton, model: Optional[Tensor] = None) -> Tensor:
+    """The height-scaled default body of measured heights.
+
+    Args:
+        height: (S,) measured heights (`foreground_height`), metres.
+        skeleton: gives the default bones.
+        model: (n_bones, 2) from `fit_height_model`; None scales the default bones by
+            `height / default_height` (no correction of the measurement's bias).
+
+    Returns:
+        (S, n_bones) float32 metres.
+    """
+    h = torch.as_tensor(height).double().reshape(-1, 1)
+    if model is None:
+        return (skeleton.default_bones().double().unsqueeze(0) * h / default_height(skeleton)).float()
+    nb = len(skeleton.bone_names)
+    if tuple(model.shape) != (nb, 2):
+        raise CalibrationError(f"height model must be ({nb}, 2), got {list(model.shape)}")
+    m = model.double()
+    return (h * m[:, 0].unsqueeze(0) + m[:, 1].unsqueeze(0)).float()
+
+
+def calibrate_from_height(depth_tpose: Tensor, camera: Camera, skeleton: Skeleton,
+                          model: Optional[Tensor] = None) -> Tuple[Tensor, float]:
+    """A subject's `bones` from T-pose frames without a body-part forest: the height-scaled default body.
+
+    The height is the median over the frames of `foreground_height` (level camera,
+    upright subject, foreground only).
+
+    Args:
+        depth_tpose: (H, W) or (B, H, W) float32 metres of one subject, `BACKGROUND` where empty.
+        camera: the frames' camera. skeleton: the skeleton.
+        model: optional (n_bones, 2) from `fit_height_model` (trained on frames of this camera).
+
+    Returns:
+        bones: (n_bones,) float32 metres. height: the median measured height, metres.
+
+    Raises:
+        CalibrationError: bad shapes, or a frame without foreground.
+    """
+    if not isinstance(depth_tpose, Tensor) or depth_tpose.dim() not in (2, 3):
+        got = list(depth_tpose.shape) if isinstance(depth_tpose, Tensor) else type(depth_tpose).__name__
+        raise CalibrationError(f"depth_tpose must be (H, W) or (B, H, W), got {got}")
+    d = depth_tpose.unsqueeze(0) if depth_tpose.dim() == 2 else depth_tpose
+    if d.shape[0] == 0 or tuple(d.shape[1:]) != (camera.height, camera.width):
+        raise CalibrationError(f"depth_tpose frames must be ({camera.height}, {camera.width}) for this camera, "
+                               f"got {list(depth_tpose.shape)}")
+    h = foreground_height(d.float(), camera)
+    if bool((h <= 0).any()):
+        raise CalibrationError(f"T-pose frames {(h <= 0).nonzero().flatten().tolist()} have no foreground "
+                               f"of any height")
+    med = h.median().reshape(1)
+    return bones_from_height(med, skeleton, model)[0], float(med[0])
 
 
 def length_errors_cm(est_bones: Tensor, true_bones: Tensor) -> Dict[str, float]:

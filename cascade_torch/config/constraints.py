@@ -367,6 +367,7 @@ DATA: Dict[str, Constraint] = {
     "on_error": (Options(("stop", "skip")),),
     "verify": (Options(("none", "quick", "full")),),
     "scene": (Options(("room",)), None),
+    "calibration": (Boolean(),),
 }
 """`data` (conf/data/*.yaml), read by `data.build` and checked by `train` / `evaluate`."""
 

@@ -24,7 +24,12 @@
    nearest depth where it fits;
 4. frames are rendered in batches of `data.batch_size` (optionally with Kinect
    v2 noise, `data.noise`) and streamed to a `DatasetWriter`, which publishes
-   the folder atomically (an interrupted build leaves nothing).
+   the folder atomically (an interrupted build leaves nothing);
+5. with `data.calibration` (the default) every frame's body also gets a T-pose
+   calibration frame (`calibration_poses`: the frame's floor and depth, facing
+   the camera), rendered with the same sensor model from its own noise stream
+   and stored beside the frames (`tpose_*` files, `body.npy`): the frames
+   themselves keep their bytes with or without it.
 
 Clips are read and retargeted one ahead in a loader thread (`data.prefetch`);
 rendering runs in this process with `data.threads` torch threads, or in
@@ -61,7 +66,8 @@ from .dataset import DatasetWriter, encode_frames
 from .procedural import body_bounds
 from .sources import make_source
 
-__all__ = ["BuildClipError", "BuildConfigError", "build", "heights_above_floor", "place", "select_frames", "main"]
+__all__ = ["BuildClipError", "BuildConfigError", "build", "calibration_poses", "heights_above_floor", "place",
+           "select_frames", "main"]
 
 from ..config import CONF_DIR as _CONF_DIR
 from ..config.constraints import DATA, TRAIN, check, check_value, split_fractions
@@ -157,6 +163,7 @@ def place(q: Tensor, height: Tensor, bones: Tensor, body: BodyModel, camera: Cam
         margin_px: pixels kept free at the image border.
 
         Each placement setting left None is `data.placement`'s default (conf/data_common/default.yaml).
+        The ranges may also hold (B,) tensors, one bound per pose.
 
     Returns:
         (B, 38) float64 placed poses.
@@ -182,8 +189,9 @@ def place(q: Tensor, height: Tensor, bones: Tensor, body: BodyModel, camera: Cam
     # Smallest depth of the body's nearest point at which the whole box fits the view.
     z_near = torch.stack([-top / tt, bottom / tb, (hi[:, 0] - lo[:, 0]) / (tl + tr),
                           torch.full_like(top, camera.near + 0.05)], 1).amax(1)
-    d_lo = torch.maximum(torch.full_like(top, distance[0]), z_near - lo[:, 2])
-    d_hi = torch.maximum(torch.full_like(top, distance[1]), d_lo)
+    # zeros + bound: a scalar or a per-frame (B,) bound (`calibration_poses`), the same values
+    d_lo = torch.maximum(torch.zeros_like(top) + distance[0], z_near - lo[:, 2])
+    d_hi = torch.maximum(torch.zeros_like(top) + distance[1], d_lo)
     d_hi = torch.minimum(d_hi, torch.maximum(camera.far - 0.05 - hi[:, 2], d_lo))
     tz = _uniform(generator, B, d_lo, d_hi)
     zn = tz + lo[:, 2]
@@ -211,6 +219,44 @@ def floor_heights(q: Tensor, height: Tensor, bones: Tensor, body: BodyModel) -> 
     rel[:, 0:3] = 0.0
     foot = body_bounds(body, rel, bones.to(torch.float64))[2]
     return q[:, 1].to(torch.float64) + foot + height.to(torch.float64)
+
+
+# T-pose calibration frames face the camera within this heading, as a user asked to stand in a
+# T-pose does (and as the calibration's body-part forest is trained, `baselines.calibrate.tpose_frames`).
+CALIBRATION_MAX_YAW_DEG = 15.0
+CALIBRATION_JITTER_DEG = 3.0
+
+
+def calibration_poses(q: Tensor, height: Tensor, bones: Tensor, body: BodyModel, camera: Camera,
+                      generator: torch.Generator, margin_px: float) -> Tensor:
+    """The T-pose calibration frame of each placed frame's body (the paper's §3 calibration).
+
+    The body stands on the frame's floor (the same camera height), at the frame's root
+    depth (pushed back where the arm span would leave the view), facing the camera with
+    the frame's heading clamped to +-`CALIBRATION_MAX_YAW_DEG`, centred sideways in the
+    admissible range, in a T-pose with +-`CALIBRATION_JITTER_DEG` joint-angle jitter.
+
+    Args:
+        q: (B, 38) placed poses. height: (B,) metres of their lowest foot point above the floor.
+        bones: (B, n_bones) their bodies. body, camera: as in `place`.
+        generator: the jitter's randomness (`place` itself draws nothing random here).
+        margin_px: pixels kept free at the image border.
+
+    Returns:
+        (B, 38) float64 placed T-poses.
+    """
+    from ..skeleton.definition import tpose_poses
+
+    B = q.shape[0]
+    t = tpose_poses(B, generator, CALIBRATION_JITTER_DEG, body.skeleton)
+    floor = floor_heights(q, height, bones, body)
+    yaw = torch.rad2deg(torch.atan2(torch.sin(q[:, 4].double()), torch.cos(q[:, 4].double())))
+    yaw = yaw.clamp(-CALIBRATION_MAX_YAW_DEG, CALIBRATION_MAX_YAW_DEG)
+    z = q[:, 2].double()
+    # degenerate ranges: every value is the frame's own; the generator draws are discarded
+    fixed = torch.Generator().manual_seed(0)
+    return place(t, torch.zeros(B, dtype=torch.float64), bones, body, camera, fixed, distance=(z, z),
+                 yaw_deg=(yaw, yaw), camera_height=(floor, floor), lateral=0.0, margin_px=margin_px)
 
 
 # ------------------------------------------------------------------ config
@@ -253,6 +299,7 @@ def _settings(cfg: DictConfig) -> Dict[str, Any]:
     s["source"] = d["source"]
     s["noise"] = d.get("noise")
     s["scene"] = d.get("scene")
+    s["calibration"] = bool(d["calibration"])
     s["threads"], s["workers"], s["prefetch"] = d["threads"], d["workers"], d["prefetch"]
     s["on_error"] = d["on_error"]  # what to do with a clip that cannot be read: stop or skip
     return s
@@ -364,11 +411,17 @@ class _RenderWorker:
         self.noise = _noise_model(noise_cfg)
         self.scene = scene
 
-    def __call__(self, q: Tensor, bones: Tensor, noise_seed: int, floor_y: Optional[Tensor] = None
-                 ) -> Tuple[Dict[str, Any], int]:
+    def __call__(self, q: Tensor, bones: Tensor, noise_seed: int, floor_y: Optional[Tensor] = None,
+                 q_tpose: Optional[Tensor] = None) -> Tuple[Dict[str, Any], int, Optional[Dict[str, Any]]]:
         # A generator per batch: the noise does not depend on which process renders what.
         g = torch.Generator().manual_seed(noise_seed)
         depth, labels = self.renderer(q, bones, noise=self.noise, generator=g)
+        enc_tpose = None
+        if q_tpose is not None:
+            # its own noise stream, so that the frames keep their bytes with or without it;
+            # the person alone (no room): what a foreground cut of the calibration frame gives
+            g_t = torch.Generator().manual_seed(noise_seed + 900_000_011)
+            enc_tpose = encode_frames(*self.renderer(q_tpose, bones, noise=self.noise, generator=g_t))
         if self.scene == "room" and floor_y is not None:
             from ..render.scene import add_room, room_depth
 
@@ -378,7 +431,7 @@ class _RenderWorker:
         y0, x0, h, w = (enc["bbox"][:, i] for i in range(4))
         H, W = depth.shape[1:]
         edge = (h > 0) & ((y0 == 0) | (x0 == 0) | (y0 + h == H) | (x0 + w == W))
-        return enc, int(edge.sum())
+        return enc, int(edge.sum()), enc_tpose
 
 
 _WORKER: Optional[_RenderWorker] = None
@@ -390,7 +443,7 @@ def _pool_init(camera: Mapping[str, float], noise_cfg: Any, threads: Optional[in
     _WORKER = _RenderWorker(camera, noise_cfg, threads, scene)
 
 
-def _pool_task(args: Tuple[Any, ...]) -> Tuple[Dict[str, Any], int]:
+def _pool_task(args: Tuple[Any, ...]) -> Tuple[Dict[str, Any], int, Optional[Dict[str, Any]]]:
     if _WORKER is None:
         raise RuntimeError("render worker used before its initialiser ran")
     return _WORKER(*args)
@@ -416,6 +469,7 @@ def _build(cfg: DictConfig, s: Dict[str, Any], t0: float) -> Dict[str, Any]:
     # Independent streams, so that e.g. switching the noise on keeps placements and bodies.
     g_place = torch.Generator().manual_seed(seed * 4 + 1)
     g_body = torch.Generator().manual_seed(seed * 4 + 2)
+    g_tpose = torch.Generator().manual_seed(seed * 4 + 3)
     order = np.random.default_rng(seed).permutation(len(source))
     max_frames = s["max_frames"]
     V, BS, n_workers = s["views_per_pose"], s["batch_size"], s["workers"]
@@ -450,10 +504,12 @@ def _build(cfg: DictConfig, s: Dict[str, Any], t0: float) -> Dict[str, Any]:
         while len(pending) > block_until:
             res, meta = pending.popleft()
             with timer("wait_or_render"):
-                enc, edge = res.get() if pool is not None else res
+                enc, edge, enc_tpose = res.get() if pool is not None else res
             stats["frames_touching_border"] += edge
             with timer("write"):
-                writer.add_encoded(enc, *meta)
+                writer.add_encoded(enc, *meta[:6])
+                if enc_tpose is not None:
+                    writer.add_calibration(enc_tpose, meta[6])
             bar.update(int(meta[0].shape[0]))
 
     try:
@@ -475,16 +531,20 @@ def _build(cfg: DictConfig, s: Dict[str, Any], t0: float) -> Dict[str, Any]:
                     bones = sampler.sample(int(q_src.shape[0]), generator=g_body)
                     q = place(q_src, h, bones, body, camera, g_place, **s["placement"]).to(torch.float32)
                     joints = skeleton.joints(q.to(torch.float64), bones.to(torch.float64)).to(torch.float32)
+                    q_tpose = (calibration_poses(q, h, bones, body, camera, g_tpose,
+                                                 s["placement"]["margin_px"]).to(torch.float32)
+                               if s["calibration"] else None)
                 floor = floor_heights(q, h, bones, body) if s["scene"] is not None else None
-                task = (q, bones, seed * 1_000_003 + n_batches, floor)
+                task = (q, bones, seed * 1_000_003 + n_batches, floor, q_tpose)
                 n_batches += 1
+                meta = (q, bones, joints, clip, frame, view, q_tpose)
                 if pool is not None:
-                    pending.append((pool.apply_async(_pool_task, (task,)), (q, bones, joints, clip, frame, view)))
+                    pending.append((pool.apply_async(_pool_task, (task,)), meta))
                     collect(2 * n_workers)
                 elif local is not None:
                     with timer("wait_or_render"):
                         res = local(*task)
-                    pending.append((res, (q, bones, joints, clip, frame, view)))
+                    pending.append((res, meta))
                     collect(0)
 
             def prepare(k: int) -> Tuple[Clip, np.ndarray, Tensor]:
@@ -571,7 +631,7 @@ def _build(cfg: DictConfig, s: Dict[str, Any], t0: float) -> Dict[str, Any]:
                     "build": {"seconds": elapsed, "frames_per_second": writer.n_frames / elapsed,
                               "poses_total": poses_total, "poses_kept": poses_kept,
                               "views_per_pose": V, "min_joint_motion": s["min_joint_motion"],
-                              "noise": noise_on, "workers": n_workers,
+                              "noise": noise_on, "workers": n_workers, "calibration_frames": s["calibration"],
                           "seconds_in": {k: round(v, 3) for k, v in seconds.items()}, **stats},
                     "source": {"kind": s["source"].get("kind"), "n_clips_available": len(source)},
                 })

@@ -15,8 +15,13 @@ A dataset is one folder (format version 1):
 | `clips.txt` | one clip id per line |
 | `split_clip.npy`, `split_random_frame.npy` | (N,) uint8 split code per frame (0 train, 1 val, 2 test) for the two protocols |
 | `camera.npy` | float64 `width, height, fx, fy, cx, cy, near, far` |
+| `tpose_depth.u16`, `tpose_labels.u8`, `tpose_mask.u8`, `tpose_bbox.npy`, `tpose_value_offsets.npy`, `tpose_mask_offsets.npy`, `tpose_q.npy` | the T-pose calibration frames (one per body, same encoding as the frames) and their poses; absent in datasets built before them |
+| `body.npy` | (N,) int32 each frame's calibration frame (its body); with the `tpose_` files |
 | `config.yaml` | the resolved build config |
 | `manifest.json` | format, version, counts, split summary, build statistics; written last |
+
+The manifest's `calibration` entry (frames, bodies) says that the calibration frames are
+there; a dataset without it loads as before and says so (`DepthDataset.has_calibration`).
 
 Foreground = a depth reading or a body label; storing only those pixels (about
 3 bytes each plus 1 bit per box pixel) keeps a 512 x 424 frame near 40 KB.
@@ -51,6 +56,7 @@ __all__ = [
     "DatasetWriter",
     "DepthDataset",
     "FORMAT",
+    "TPOSE_PREFIX",
     "VERSION",
     "SPLITS",
     "PROTOCOLS",
@@ -291,6 +297,57 @@ def verify_files(path: PathLike, manifest: Mapping[str, Any], level: str = "quic
                                f"{'' if level == 'full' else '; quick check of sampled blocks'})")
 
 
+TPOSE_PREFIX = "tpose_"
+"""File-name prefix of the calibration frames' stream (`tpose_depth.u16`, `tpose_bbox.npy`, ...)."""
+
+
+class _StreamWriter:
+    """One stream of encoded frames: `<prefix>depth.u16`, `labels.u8`, `mask.u8` and, at
+    `finish`, the arrays `<prefix>bbox`, `value_offsets`, `mask_offsets`."""
+
+    def __init__(self, folder: Path, prefix: str, height: int, width: int) -> None:
+        self.prefix, self.height, self.width = prefix, height, width
+        self.depth = open(folder / f"{prefix}depth.u16", "wb")
+        self.labels = open(folder / f"{prefix}labels.u8", "wb")
+        self.mask = open(folder / f"{prefix}mask.u8", "wb")
+        self.bbox: List[np.ndarray] = []
+        self.counts: List[np.ndarray] = []
+        self.mask_len: List[int] = []
+        self.n = 0
+
+    def write(self, enc: Mapping[str, Any]) -> int:
+        """Append the frames of one `encode_frames` result; returns how many."""
+        B = int(enc["bbox"].shape[0])
+        bb = enc["bbox"]
+        if B and (bb[:, 0].min() < 0 or (bb[:, 0] + bb[:, 2]).max() > self.height
+                  or bb[:, 1].min() < 0 or (bb[:, 1] + bb[:, 3]).max() > self.width):
+            raise ValueError(f"bounding boxes exceed the {self.height} x {self.width} image")
+        self.depth.write(enc["values"].astype("<u2").tobytes())
+        self.labels.write(enc["labels"].tobytes())
+        for m in enc["masks"]:
+            self.mask.write(m.tobytes())
+            self.mask_len.append(int(m.shape[0]))
+        self.bbox.append(enc["bbox"])
+        self.counts.append(enc["counts"])
+        self.n += B
+        return B
+
+    def close(self) -> None:
+        for f in (self.depth, self.labels, self.mask):
+            if not f.closed:
+                f.close()
+
+    def finish(self) -> Dict[str, np.ndarray]:
+        """Close the files; the stream's arrays by file stem."""
+        self.close()
+        counts = np.concatenate(self.counts) if self.counts else np.zeros(0, np.int64)
+        mask_len = np.asarray(self.mask_len, dtype=np.int64)
+        p = self.prefix
+        return {f"{p}bbox": np.concatenate(self.bbox) if self.bbox else np.zeros((0, 4), np.int32),
+                f"{p}value_offsets": np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+                f"{p}mask_offsets": np.concatenate([[0], np.cumsum(mask_len)]).astype(np.int64)}
+
+
 class DatasetWriter:
     """Streams batches of rendered frames into a partial folder and publishes it atomically.
 
@@ -319,12 +376,11 @@ class DatasetWriter:
         if self.tmp.exists():
             shutil.rmtree(self.tmp)
         self.tmp.mkdir()
-        self._depth = open(self.tmp / "depth.u16", "wb")
-        self._labels = open(self.tmp / "labels.u8", "wb")
-        self._mask = open(self.tmp / "mask.u8", "wb")
-        self._bbox: List[np.ndarray] = []
-        self._counts: List[np.ndarray] = []
-        self._mask_len: List[int] = []
+        self._frames = _StreamWriter(self.tmp, "", self.height, self.width)
+        # T-pose calibration frames, one per body (opened on the first `add_calibration`)
+        self._tpose: Optional[_StreamWriter] = None
+        self._tpose_q: List[np.ndarray] = []
+        self._body: List[np.ndarray] = []
         self._arrays: Dict[str, List[np.ndarray]] = {k: [] for k in ("q", "bones", "joints", "clip", "frame", "view")}
         self._dims = {"q": (n_dof,), "bones": (n_bones,), "joints": (n_joints, 3)}
         self.n_frames = 0
@@ -339,9 +395,9 @@ class DatasetWriter:
 
     def abort(self) -> None:
         """Close and delete the partial folder."""
-        for f in (self._depth, self._labels, self._mask):
-            if not f.closed:
-                f.close()
+        for st in (self._frames, self._tpose):
+            if st is not None:
+                st.close()
         shutil.rmtree(self.tmp, ignore_errors=True)
 
     def add(self, depth: Tensor, labels: Tensor, q: Tensor, bones: Tensor, joints: Tensor,
@@ -360,18 +416,7 @@ class DatasetWriter:
     def add_encoded(self, enc: Mapping[str, Any], q: Tensor, bones: Tensor, joints: Tensor,
                     clip: Tensor, frame: Tensor, view: Tensor) -> None:
         """Append B frames already encoded by `encode_frames` (e.g. in a worker process)."""
-        B = int(enc["bbox"].shape[0])
-        bb = enc["bbox"]
-        if B and (bb[:, 0].min() < 0 or (bb[:, 0] + bb[:, 2]).max() > self.height
-                  or bb[:, 1].min() < 0 or (bb[:, 1] + bb[:, 3]).max() > self.width):
-            raise ValueError(f"bounding boxes exceed the {self.height} x {self.width} image")
-        self._depth.write(enc["values"].astype("<u2").tobytes())
-        self._labels.write(enc["labels"].tobytes())
-        for m in enc["masks"]:
-            self._mask.write(m.tobytes())
-            self._mask_len.append(int(m.shape[0]))
-        self._bbox.append(enc["bbox"])
-        self._counts.append(enc["counts"])
+        B = self._frames.write(enc)
         for name, x, dt in (("q", q, np.float32), ("bones", bones, np.float32), ("joints", joints, np.float32),
                             ("clip", clip, np.int32), ("frame", frame, np.int32), ("view", view, np.int32)):
             a = torch.as_tensor(x).detach().cpu().numpy().astype(dt)
@@ -381,6 +426,41 @@ class DatasetWriter:
                 raise ValueError(f"{name} must have shape [{B}], got {list(a.shape)}")
             self._arrays[name].append(a)
         self.n_frames += B
+
+    def add_calibration(self, enc: Mapping[str, Any], q: Tensor, body: Optional[Tensor] = None) -> None:
+        """Append T-pose calibration frames of the bodies of the frames added last.
+
+        Every body of a dataset gets one calibration frame (the paper's subject
+        calibration, §3): the person in a T-pose, rendered with that body. `body` gives,
+        for each of the last `len(body)` frames added, the index of its calibration
+        frame; None: the B calibration frames belong to the last B frames, in order
+        (every frame its own body, as `data.build` renders).
+
+        Args:
+            enc: B T-pose frames encoded by `encode_frames`.
+            q: (B, 38) their poses.
+            body: optional (M,) int calibration index of each of the last M frames.
+
+        Raises:
+            ValueError: shapes that do not match, or more frames claimed than were added.
+        """
+        if self._tpose is None:
+            self._tpose = _StreamWriter(self.tmp, TPOSE_PREFIX, self.height, self.width)
+        start = self._tpose.n
+        B = self._tpose.write(enc)
+        a = torch.as_tensor(q).detach().cpu().numpy().astype(np.float32)
+        if a.shape != (B,) + self._dims["q"]:
+            raise ValueError(f"q must have shape {[B, *self._dims['q']]}, got {list(a.shape)}")
+        self._tpose_q.append(a)
+        idx = (np.arange(start, start + B, dtype=np.int32) if body is None
+               else torch.as_tensor(body).detach().cpu().numpy().astype(np.int32).reshape(-1))
+        done = sum(x.shape[0] for x in self._body)
+        if idx.shape[0] > self.n_frames - done:
+            raise ValueError(f"calibration indices for {idx.shape[0]} frames, but only {self.n_frames - done} "
+                             f"frames have none yet")
+        if idx.shape[0] and (idx.min() < 0 or idx.max() >= self._tpose.n):
+            raise ValueError(f"body indices must be in [0, {self._tpose.n}), got [{idx.min()}, {idx.max()}]")
+        self._body.append(idx)
 
     def finish(self, clip_ids: Sequence[str], fractions: Sequence[float], seed: int,
                config_yaml: str = "", manifest_extra: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
@@ -396,8 +476,6 @@ class DatasetWriter:
         Returns:
             The manifest as written.
         """
-        for f in (self._depth, self._labels, self._mask):
-            f.close()
         t = self.tmp
         N = self.n_frames
         cat = lambda k, shape, dt: (np.concatenate(self._arrays[k]) if self._arrays[k]  # noqa: E731
@@ -407,11 +485,17 @@ class DatasetWriter:
             "joints": cat("joints", self._dims["joints"], np.float32), "clip": cat("clip", (), np.int32),
             "frame": cat("frame", (), np.int32), "view": cat("view", (), np.int32),
         }
-        counts = np.concatenate(self._counts) if self._counts else np.zeros(0, np.int64)
-        mask_len = np.asarray(self._mask_len, dtype=np.int64)
-        arrays["bbox"] = np.concatenate(self._bbox) if self._bbox else np.zeros((0, 4), np.int32)
-        arrays["value_offsets"] = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        arrays["mask_offsets"] = np.concatenate([[0], np.cumsum(mask_len)]).astype(np.int64)
+        arrays.update(self._frames.finish())
+        calibration: Optional[Dict[str, Any]] = None
+        if self._tpose is not None:
+            n_body = sum(x.shape[0] for x in self._body)
+            if n_body != N:
+                raise ValueError(f"{N} frames but calibration indices for {n_body}: every frame needs its body")
+            arrays.update(self._tpose.finish())
+            arrays[TPOSE_PREFIX + "q"] = np.concatenate(self._tpose_q)
+            arrays["body"] = np.concatenate(self._body) if N else np.zeros(0, np.int32)
+            calibration = {"frames": int(self._tpose.n), "bodies": int(np.unique(arrays["body"]).shape[0]),
+                           "pose": "t_pose"}
         clip = arrays["clip"]
         n_clips = len(clip_ids)
         if N and (clip.min() < 0 or clip.max() >= n_clips):
@@ -443,6 +527,8 @@ class DatasetWriter:
             "bytes": data_bytes, "bytes_per_frame": data_bytes / max(N, 1),
             "files": file_checksums(t),
         }
+        if calibration is not None:
+            manifest["calibration"] = calibration
         if manifest_extra:
             manifest.update(manifest_extra)
         tmp_manifest = t / (MANIFEST + ".tmp")
@@ -554,6 +640,26 @@ class DepthDataset(torch.utils.data.Dataset):
         self._depth = raw("depth.u16", np.dtype("<u2"), int(self._voff[-1]))
         self._labels = raw("labels.u8", np.uint8, int(self._voff[-1]))
         self._mask = raw("mask.u8", np.uint8, int(self._moff[-1]))
+        # T-pose calibration frames (datasets built before they existed have none)
+        self.has_calibration = isinstance(m.get("calibration"), dict)
+        if self.has_calibration:
+            tp = TPOSE_PREFIX
+            K = int(m["calibration"]["frames"])
+            self._t_bbox, self._t_q = load(tp + "bbox"), load(tp + "q")
+            self._t_voff, self._t_moff = load(tp + "value_offsets"), load(tp + "mask_offsets")
+            self._body = load("body")
+            if self._body.shape != (N,):
+                raise DatasetError(f"{p}: body.npy has shape {list(self._body.shape)}, expected [{N}]")
+            for name, a, n in ((tp + "bbox", self._t_bbox, K), (tp + "q", self._t_q, K),
+                               (tp + "value_offsets", self._t_voff, K + 1), (tp + "mask_offsets", self._t_moff, K + 1)):
+                if a.shape[0] != n:
+                    raise DatasetError(f"{p}: {name}.npy has {a.shape[0]} rows, expected {n} "
+                                       f"({K} calibration frames in the manifest)")
+            if N and (int(np.min(self._body)) < 0 or int(np.max(self._body)) >= K):
+                raise DatasetError(f"{p}: body.npy indices must lie in [0, {K})")
+            self._t_depth = raw(tp + "depth.u16", np.dtype("<u2"), int(self._t_voff[-1]))
+            self._t_labels = raw(tp + "labels.u8", np.uint8, int(self._t_voff[-1]))
+            self._t_mask = raw(tp + "mask.u8", np.uint8, int(self._t_moff[-1]))
         cam = load("camera")
         from ..camera.pinhole import Camera
 
@@ -617,13 +723,8 @@ class DepthDataset(torch.utils.data.Dataset):
             (`index` = frame number in the folder).
         """
         rows = self._rows(indices)
-        vs, ve = self._voff[rows], self._voff[rows + 1]
-        ms, me = self._moff[rows], self._moff[rows + 1]
-        vidx = _ranges(vs, ve - vs)
-        midx = _ranges(ms, me - ms)
-        depth, labels = decode_frames(np.asarray(self._bbox[rows]), np.asarray(self._mask[midx]), me - ms,
-                                      np.asarray(self._depth[vidx]), np.asarray(self._labels[vidx]),
-                                      self.height, self.width)
+        depth, labels = self._decode(rows, self._bbox, self._voff, self._moff, self._depth, self._labels,
+                                     self._mask)
         return {
             "depth": depth, "labels": labels,
             "q": torch.from_numpy(np.ascontiguousarray(self._q[rows])),
@@ -633,6 +734,53 @@ class DepthDataset(torch.utils.data.Dataset):
             "frame": torch.from_numpy(np.asarray(self._frame[rows]).astype(np.int64)),
             "index": torch.from_numpy(rows.copy()),
         }
+
+    def _decode(self, rows: np.ndarray, bbox: np.ndarray, voff: np.ndarray, moff: np.ndarray, values: np.ndarray,
+                labels: np.ndarray, mask: np.ndarray) -> tuple[Tensor, Tensor]:
+        vs, ve = voff[rows], voff[rows + 1]
+        ms, me = moff[rows], moff[rows + 1]
+        vidx = _ranges(vs, ve - vs)
+        midx = _ranges(ms, me - ms)
+        return decode_frames(np.asarray(bbox[rows]), np.asarray(mask[midx]), me - ms, np.asarray(values[vidx]),
+                             np.asarray(labels[vidx]), self.height, self.width)
+
+    # ------------------------------------------------------------- calibration frames
+    def _need_calibration(self) -> None:
+        if not self.has_calibration:
+            raise DatasetError(f"{self.path} has no T-pose calibration frames (built before they existed, or with "
+                               f"data.calibration=false); build it again to calibrate its bodies")
+
+    @property
+    def bodies(self) -> Tensor:
+        """(N,) int64 calibration frame (body) of each frame of this split.
+
+        Raises:
+            DatasetError: the dataset has no calibration frames (`has_calibration`).
+        """
+        self._need_calibration()
+        return torch.from_numpy(np.asarray(self._body[self.indices]).astype(np.int64))
+
+    def calibration_batch(self, bodies: Union[Sequence[int], np.ndarray, Tensor]) -> Dict[str, Tensor]:
+        """The T-pose calibration frames of `bodies` (indices as in `bodies`), decoded together.
+
+        Each is the body of its frames in a T-pose (arms sideways, a few degrees of
+        jitter), rendered at the same camera height and distance, facing the camera
+        within 15 degrees, with the same sensor model as the frames.
+
+        Returns:
+            dict: `depth` (K, H, W) float32 metres, `labels` (K, H, W) uint8, `q` (K, 38) float32.
+
+        Raises:
+            DatasetError: the dataset has no calibration frames. IndexError: a body out of range.
+        """
+        self._need_calibration()
+        k = np.asarray(bodies.cpu().numpy() if isinstance(bodies, Tensor) else bodies, dtype=np.int64).reshape(-1)
+        K = int(self._t_bbox.shape[0])
+        if ((k < 0) | (k >= K)).any():
+            raise IndexError(f"calibration frame {int(k[(k < 0) | (k >= K)][0])} out of range for {K} frames")
+        depth, labels = self._decode(k, self._t_bbox, self._t_voff, self._t_moff, self._t_depth, self._t_labels,
+                                     self._t_mask)
+        return {"depth": depth, "labels": labels, "q": torch.from_numpy(np.ascontiguousarray(self._t_q[k]))}
 
     def foreground_crops(self, indices: Optional[Union[Sequence[int], np.ndarray, Tensor]] = None,
                          chunk: int = 4096) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

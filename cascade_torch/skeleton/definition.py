@@ -487,3 +487,23 @@ class Skeleton(nn.Module):
         import pytorch_kinematics as pk
 
         return pk.build_chain_from_urdf(self.urdf(torch.as_tensor(bones)).encode())
+
+
+def tpose_poses(n: int, generator: Optional[torch.Generator] = None, jitter_deg: float = 3.0,
+                skeleton: Optional[Skeleton] = None) -> Tensor:
+    """T-poses as people perform them: `Skeleton.t_pose()` plus uniform joint-angle jitter.
+
+    Args:
+        n: number of poses. generator: randomness.
+        jitter_deg: half-width of the uniform jitter of every rotational DOF, degrees.
+        skeleton: gives the T-pose and the limits; default skeleton if None.
+
+    Returns:
+        (n, 38) float32, root at the origin, clamped to the joint limits.
+    """
+    sk = skeleton if skeleton is not None else Skeleton.default()
+    q = sk.t_pose().double().unsqueeze(0).repeat(n, 1)
+    u = torch.rand(n, q.shape[1] - 3, generator=generator, dtype=torch.float64) * 2.0 - 1.0
+    q[:, 3:] += math.radians(jitter_deg) * u
+    lim = sk.limits.double()
+    return torch.maximum(torch.minimum(q, lim[:, 1]), lim[:, 0]).float()

@@ -41,6 +41,10 @@ noise: null
 # under the feet, walls and boxes behind and beside at random distances; the labels stay
 # the person's; cascade_torch.render.scene).
 scene: null
+# Render a T-pose calibration frame of every body (each frame has its own body and
+# placement): the subject calibration of the paper's §3, which evaluation uses to estimate
+# the bones the model is given. false: no calibration frames (evaluation then uses the true bones and says so).
+calibration: true
 # A clip that cannot be read (or gives non-finite poses): stop the build naming it, or skip it.
 on_error: stop
 # Checksums of a cached dataset compared when a run opens it: full (every byte, once per run),

@@ -8,18 +8,20 @@ from cascade_torch.baselines.body_parts import BodyPartPoseEstimator, fit_part_c
 from cascade_torch.skeleton.body import BodyModel, BodySampler
 from cascade_torch.baselines.calibrate import (
     CalibrationError,
+    bones_from_height,
     bones_from_joints,
     calibrate,
+    calibrate_from_height,
     default_height,
+    fit_height_model,
     fit_length_model,
     foreground_height,
     length_coefficients,
     length_errors_cm,
     tpose_frames,
-    tpose_poses,
 )
 from cascade_torch.camera.pinhole import Camera
-from cascade_torch.skeleton.definition import LENGTH_NAMES, Skeleton
+from cascade_torch.skeleton.definition import LENGTH_NAMES, Skeleton, tpose_poses
 
 NL = len(LENGTH_NAMES)
 
@@ -124,3 +126,42 @@ def test_tpose_frames_are_seeded():
     a, b = tpose_frames(2, seed=7), tpose_frames(2, seed=7)
     assert torch.equal(a["depth"], b["depth"]) and torch.equal(a["bones"], b["bones"])
     assert not torch.equal(a["depth"], tpose_frames(2, seed=8)["depth"])
+
+
+def test_fit_height_model_recovers_a_linear_body():
+    sk = Skeleton.default()
+    h = torch.linspace(1.4, 1.9, 9, dtype=torch.float64)
+    a, b = torch.rand(24, dtype=torch.float64) * 0.2, torch.rand(24, dtype=torch.float64) * 0.05
+    bones = h.unsqueeze(1) * a + b
+    m = fit_height_model(h, bones.float())
+    assert m.shape == (24, 2) and torch.allclose(m[:, 0].double(), a, atol=1e-4)
+    assert torch.allclose(bones_from_height(h, sk, m).double(), bones, atol=1e-5)
+    # without a model: the default body scaled by height / default height
+    got = bones_from_height(torch.tensor([default_height(sk)]), sk)
+    assert torch.allclose(got[0], sk.default_bones(), atol=1e-6)
+    with pytest.raises(CalibrationError, match="at least 2 subjects"):
+        fit_height_model(h[:1], bones[:1].float())
+    with pytest.raises(CalibrationError, match="positive and finite"):
+        fit_height_model(torch.tensor([1.5, float("nan")]), bones[:2].float())
+    with pytest.raises(CalibrationError, match=r"height model must be \(24, 2\)"):
+        bones_from_height(h, sk, m[:3])
+
+
+def test_height_calibration_of_new_bodies_from_rendered_t_poses():
+    sk = Skeleton.default()
+    cam = Camera.kinect_v2()
+    tr = tpose_frames(24, seed=51, camera=cam)
+    te = tpose_frames(6, seed=52, camera=cam)
+    m = fit_height_model(foreground_height(tr["depth"], cam), tr["bones"])
+    got = torch.stack([calibrate_from_height(te["depth"][i], cam, sk, m)[0] for i in range(6)])
+    raw = torch.stack([calibrate_from_height(te["depth"][i], cam, sk)[0] for i in range(6)])
+    e, e_raw = length_errors_cm(got, te["bones"]), length_errors_cm(raw, te["bones"])
+    default = length_errors_cm(sk.default_bones().expand(6, -1), te["bones"])
+    # the fitted model removes the measured height's bias; both beat the default body
+    assert e["length_error_cm"] < 1.0 and e["length_error_cm"] < e_raw["length_error_cm"] < default["length_error_cm"]
+    bones, h = calibrate_from_height(te["depth"][:2], cam, sk, m)
+    assert 1.3 < h < 2.0 and bones.shape == (24,)
+    with pytest.raises(CalibrationError, match="must be"):
+        calibrate_from_height(te["depth"][:, :10], cam, sk)
+    with pytest.raises(CalibrationError, match="no foreground"):
+        calibrate_from_height(torch.full((cam.height, cam.width), BACKGROUND), cam, sk)

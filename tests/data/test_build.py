@@ -225,3 +225,38 @@ def test_room_scene_surrounds_the_person_and_keeps_labels(tmp_path):
     assert int((xa["labels"] > 0).sum() - person.sum()) <= 0.01 * int((xa["labels"] > 0).sum())
     with pytest.raises(B.BuildConfigError, match="scene"):
         B.build(_cfg(TINY + [f"data.output={tmp_path / 'x'}", "data.scene=garden"]))
+
+
+def test_calibration_frames_keep_the_frames_bytes_and_show_each_body_in_a_t_pose(tmp_path):
+    on, off = tmp_path / "on", tmp_path / "off"
+    B.build(_cfg(TINY + [f"data.output={on}", "seed=3"]))
+    B.build(_cfg(TINY + [f"data.output={off}", "seed=3", "data.calibration=false"]))
+    frames = sorted(f.name for f in off.iterdir() if f.suffix not in (".yaml", ".json"))
+    for name in frames:  # the frames' files are the same bytes with or without calibration
+        assert (on / name).read_bytes() == (off / name).read_bytes(), name
+    assert not DepthDataset(off, split="all").has_calibration
+    ds = DepthDataset(on, split="all", verify="full")
+    assert ds.has_calibration and torch.equal(ds.bodies, torch.arange(len(ds)))
+    cal = ds.calibration_batch(ds.bodies)
+    q, tq = ds.q.double(), cal["q"].double()
+    sk = Skeleton.default()
+    body = BodyModel(sk)
+    # the arms are sideways (T-pose within the jitter), the heading faces the camera within 15 deg
+    t = sk.t_pose().double()
+    assert (tq[:, 6:] - t[6:]).abs().max() <= math.radians(3.0) + 1e-6
+    assert tq[:, 4].abs().max() <= math.radians(15.0) + 1e-6
+    # the same floor (camera height) and at least the frame's depth
+    foot_frame = body_bounds(body, q, ds.bones.double())[2]
+    foot_t = body_bounds(body, tq, ds.bones.double())[2]
+    assert (tq[:, 2] >= q[:, 2] - 1e-5).all()
+    # the T-pose's soles stand on the floor; the frame's lowest point is on or above it
+    assert (foot_frame <= foot_t + 1e-4).all()
+    # the whole T-pose is in view, and it is the frame's body that was rendered
+    d = cal["depth"] < 100
+    assert d.flatten(1).any(1).all()
+    assert not (d[:, 0].any() or d[:, -1].any() or d[:, :, 0].any() or d[:, :, -1].any())
+    from cascade_torch.render.raster import render
+
+    again = render(cal["q"][:2], ds.bones[:2], ds.camera)[0]
+    assert torch.allclose(torch.where(again < 65.5, torch.round(again * 1000) / 1000, again), cal["depth"][:2],
+                          atol=1e-5)

@@ -241,3 +241,70 @@ def test_foreground_crops_hold_the_frames(tmp_path):
         assert torch.equal(torch.from_numpy(img), ref[r])
     whole = ds.foreground_crops()
     assert whole[0].shape[0] >= flat.shape[0] and whole[1].shape == (len(ds),)
+
+
+def _write_with_calibration(path, B=8, n_batches=2):
+    """Frames and one T-pose calibration frame per frame (every frame its own body)."""
+    tposes = []
+    with DatasetWriter(path, CAM, n_dof=38, n_joints=24, n_bones=24) as w:
+        for i in range(n_batches):
+            d, l = _frames(B, i)
+            w.add(d, l, torch.randn(B, 38), torch.rand(B, 24), torch.randn(B, 24, 3),
+                  torch.tensor([(i * B + k) % 4 for k in range(B)], dtype=torch.int32),
+                  torch.arange(B, dtype=torch.int32) + i * B, torch.zeros(B, dtype=torch.int32))
+            td, tl = _frames(B, 100 + i)
+            tq = torch.randn(B, 38)
+            w.add_calibration(encode_frames(td, tl), tq)
+            tposes.append((td, tl, tq))
+        w.finish(["a", "b", "c", "d"], (0.5, 0.25, 0.25), seed=4)
+    return [torch.cat([t[k] for t in tposes]) for k in range(3)]
+
+
+def test_calibration_frames_round_trip_with_checksums(tmp_path):
+    path = tmp_path / "ds"
+    td, tl, tq = _write_with_calibration(path)
+    ds = DepthDataset(path, split="all", verify="full")
+    assert ds.has_calibration and ds.manifest["calibration"] == {"frames": 16, "bodies": 16, "pose": "t_pose"}
+    assert torch.equal(ds.bodies, torch.arange(16))
+    b = ds.calibration_batch(ds.bodies[[3, 0, 11]])
+    want = torch.where(td[[3, 0, 11]] < 65.5, torch.round(td[[3, 0, 11]] * 1000) / 1000, td[[3, 0, 11]])
+    assert torch.allclose(b["depth"], want, atol=1e-6) and torch.equal(b["labels"], tl[[3, 0, 11]])
+    assert torch.equal(b["q"], tq[[3, 0, 11]])
+    # a split sees the bodies of its own frames
+    test = DepthDataset(path, split="test")
+    assert torch.equal(test.bodies, torch.as_tensor(test.indices))
+    # the calibration files are in the manifest's checksums: damage is found
+    assert {"tpose_depth.u16", "tpose_bbox.npy", "tpose_q.npy", "body.npy"} <= set(ds.manifest["files"])
+    with open(path / "tpose_depth.u16", "r+b") as fh:
+        fh.seek(0)
+        first = fh.read(2)
+        fh.seek(0)
+        fh.write(bytes([first[0] ^ 0xFF, first[1]]))
+    with pytest.raises(DatasetError, match="tpose_depth.u16"):
+        DepthDataset(path, verify="full")
+    with pytest.raises(IndexError, match="out of range"):
+        ds.calibration_batch([16])
+
+
+def test_a_dataset_without_calibration_frames_loads_and_says_so(tmp_path):
+    path = tmp_path / "old"
+    _write(path)
+    ds = DepthDataset(path, split="all")
+    assert not ds.has_calibration and "calibration" not in ds.manifest
+    assert not any(f.name.startswith("tpose_") for f in path.iterdir())
+    with pytest.raises(DatasetError, match="no T-pose calibration frames"):
+        ds.calibration_batch([0])
+    with pytest.raises(DatasetError, match="no T-pose calibration frames"):
+        ds.bodies
+
+
+def test_every_frame_needs_its_calibration_frame(tmp_path):
+    with pytest.raises(ValueError, match="calibration indices for 4"):
+        with DatasetWriter(tmp_path / "ds", CAM) as w:
+            d, l = _frames(8, 0)
+            w.add(d, l, torch.randn(8, 38), torch.rand(8, 24), torch.randn(8, 24, 3),
+                  torch.zeros(8, dtype=torch.int32), torch.arange(8, dtype=torch.int32),
+                  torch.zeros(8, dtype=torch.int32))
+            w.add_calibration(encode_frames(*_frames(4, 1)), torch.randn(4, 38))
+            w.finish(["a"], (1.0, 0.0, 0.0), seed=0)
+    assert not (tmp_path / "ds").exists()
