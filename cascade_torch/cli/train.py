@@ -7,6 +7,7 @@ from omegaconf import DictConfig
 
 from ..config import CONF_DIR
 from ..training.train import train
+from ..evaluation.metrics import bones_text
 from .args import run_job
 
 log = logging.getLogger("cascade_torch.train")
@@ -20,6 +21,7 @@ def _summary(result: Mapping[str, Any]) -> str:
         f"{result.get('frac_under_6cm', float('nan')):.2f}, bone length error "
         f"{result.get('bone_length_error_cm', float('nan')):.1e} cm, {result.get('n_frames')} frames; "
         f"training {result.get('train_time_s', 0.0):.1f} s, total {result.get('total_time_s', 0.0):.1f} s",
+        bones_text(result),
         f"run folder:   {f.get('run_dir')}",
         f"model:        {f.get('model')}",
         f"checkpoint:   {f.get('checkpoint')}",

@@ -10,8 +10,10 @@ dataset, and evaluates the chosen split in batches. Writes `per_joint_rmse.txt`,
 `evaluation.json` and, with `save_images=true`, overlay pictures into the
 output folder; prints as its LAST stdout line one JSON object with
 `mean_joint_error_cm`, `per_joint_rmse_cm`, `frac_under_4cm`,
-`frac_under_6cm`, `bone_length_error_cm`, `n_frames` (DESIGN.md) plus the
-split, protocol, dataset and checkpoint.
+`frac_under_6cm`, `bone_length_error_cm`, `n_frames` (DESIGN.md), scored with
+the bones calibrated from each body's T-pose frame (`bones`, `calibration`,
+`calibration_bone_error_cm`, `mean_joint_error_cm_true_bones` beside them), plus
+the split, protocol, dataset and checkpoint.
 """
 
 from __future__ import annotations
@@ -176,10 +178,11 @@ def evaluate(cfg: DictConfig, overrides: Optional[List[str]] = None) -> Dict[str
             f = img_dir / f"{cfg.split}_overlays.png"
             cv2.imwrite(str(f), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR))
             images.append(str(f))
-    from .metrics import METRIC_KEYS
+    from .metrics import BONES_KEYS, METRIC_KEYS
 
-    result: Dict[str, Any] = {k: m[k] for k in METRIC_KEYS}
+    result: Dict[str, Any] = {k: m[k] for k in METRIC_KEYS + BONES_KEYS if k in m}
     result.update({
+        "calibration": m.get("calibration"), "true_bones": m.get("true_bones"),
         "split": str(cfg.split), "protocol": protocol, "group_error_cm": m["group_error_cm"],
         "median_frame_error_cm": m["median_frame_error_cm"], "ms_per_frame": m["ms_per_frame"],
         "batch_size": batch_size,

@@ -10,7 +10,7 @@ not depend on the thread count or on how the frames were batched.
 """
 
 import math
-from typing import Dict, Optional, Sequence, Union
+from typing import Any, Dict, Mapping, Optional, Sequence, Union
 
 import torch
 from torch import Tensor
@@ -19,6 +19,9 @@ from ..skeleton.definition import Skeleton
 
 METRIC_KEYS = ("mean_joint_error_cm", "per_joint_rmse_cm", "frac_under_4cm", "frac_under_6cm",
                "bone_length_error_cm", "n_frames")
+# Beside the headline (estimated bones): where the bones came from, the error with the true
+# bones and the calibration's own bone-length error (`evaluation.scoring.evaluate_model`).
+BONES_KEYS = ("bones", "mean_joint_error_cm_true_bones", "calibration_bone_error_cm")
 
 
 def exact_sum(t: Tensor) -> float:
@@ -49,6 +52,15 @@ def summary_text(m: Dict[str, object], what: str = "") -> str:
             f"{m.get('n_frames')} frames")
 
 
+def bones_text(m: Mapping[str, Any]) -> str:
+    """One line on the bones the model was given: calibrated (with the true-bones figure) or the true ones."""
+    if m.get("bones") == "calibrated":
+        return (f"bones: calibrated from each body's T-pose frame ({m.get('calibration_bone_error_cm', float('nan')):.2f}"
+                f" cm length error); with the true bones {m.get('mean_joint_error_cm_true_bones', float('nan')):.2f} cm")
+    reason = (m.get("calibration") or {}).get("reason", "")
+    return f"bones: the true ones{' - ' + reason if reason else ''}"
+
+
 def _check_joints(name: str, t: Tensor, n_joints: int) -> None:
     if t.dim() != 3 or t.shape[1] != n_joints or t.shape[2] != 3:
         raise ValueError(f"{name} must have shape (N, {n_joints}, 3), got {tuple(t.shape)}")
@@ -72,6 +84,7 @@ def pose_metrics(
     skeleton: Skeleton,
     pred_q: Optional[Tensor] = None,
     bones: Optional[Tensor] = None,
+    ref_bones: Optional[Tensor] = None,
 ) -> Dict[str, Union[float, int, Dict[str, float]]]:
     """DESIGN.md's metrics for N frames.
 
@@ -86,12 +99,16 @@ def pose_metrics(
             joint_position model, whose q is just its initial pose) the bone lengths
             are measured on `pred_joints` themselves.
         bones: (n_bones,) or (N, n_bones), needed with `pred_q`.
+        ref_bones: optional (N, n_bones) bodies the model was given in place of the
+            true ones (estimated by calibration): the bone-length error is then measured
+            against their lengths (float64 FK), so that it keeps saying whether the model
+            keeps the bones it is given exact; the truth's lengths if None.
 
     Returns:
         dict with `mean_joint_error_cm`, `per_joint_rmse_cm` (joint name -> cm),
         `frac_under_4cm`, `frac_under_6cm`, `bone_length_error_cm` (mean over bones
-        and frames of |predicted - true| parent-child distance, the truth taken from
-        `gt_joints`), `n_frames`.
+        and frames of |predicted - reference| parent-child distance, the reference
+        taken from `gt_joints`, or from `ref_bones`), `n_frames`.
     """
     J = len(skeleton.joint_names)
     _check_joints("pred_joints", pred_joints, J)
@@ -112,7 +129,13 @@ def pose_metrics(
         fk = skeleton.joints(pred_q.double(), bones.double())
         if float((fk - pred_joints.double()).abs().max()) <= 1e-3:
             bone_src = fk
-    bl_err = (bone_lengths(bone_src, skeleton.parents) - bone_lengths(gt_joints, skeleton.parents)).abs()
+    if ref_bones is not None:
+        rb = ref_bones.double().reshape(-1, ref_bones.shape[-1]).expand(N, -1)
+        q0 = torch.zeros(N, len(skeleton.dof_names), dtype=torch.float64)  # lengths do not depend on q
+        ref = bone_lengths(skeleton.joints(q0, rb), skeleton.parents)
+    else:
+        ref = bone_lengths(gt_joints, skeleton.parents)
+    bl_err = (bone_lengths(bone_src, skeleton.parents) - ref).abs()
     return {
         "mean_joint_error_cm": exact_mean(err) * 100.0,
         "per_joint_rmse_cm": {n: float(v) for n, v in zip(skeleton.joint_names, rmse.tolist())},

@@ -31,7 +31,10 @@ def evaluate_tracking(model: Estimator, dataset: Path, split: str = "test", prot
     joint angles (and root pitch and roll) of every frame: the person moves as in the
     capture, in place.
 
-    The model must run at the dataset's camera (`Estimator.set_camera`, `infer camera=NAME`).
+    The model is given each body's bones calibrated from its T-pose frame
+    (`scoring.calibration_bones`; the true bones, said under `bones`, for a dataset
+    without calibration frames). The model must run at the dataset's camera
+    (`Estimator.set_camera`, `infer camera=NAME`).
 
     Raises:
         InferError: the dataset was rendered at another camera than the model runs at.
@@ -47,19 +50,27 @@ def evaluate_tracking(model: Estimator, dataset: Path, split: str = "test", prot
         raise InferError(f"dataset {dataset} was rendered at camera {[dc[k] for k in keys]} ({', '.join(keys)}), "
                          f"the model runs at {[mc[k] for k in keys]}: pass camera=NAME (conf/camera/) or "
                          f"camera.fx=... camera.fy=... camera.cx=... camera.cy=... matching the dataset")
+    # the bones the model is given: each body's calibrated ones (its T-pose frame), as in
+    # `evaluate`; the true ones (said in the result) for a dataset without calibration frames
+    from ..skeleton.definition import Skeleton
+    from .scoring import calibration_bones
+
+    est, bones_info = calibration_bones(ds, Skeleton.default())
+    given = est if est is not None else ds.bones
     # one sequence per (clip, view): every view of a clip has its own body and placement
     clips, views, frs = ds.clips.numpy(), ds.views.numpy(), ds.frames.numpy()
     order = np.lexsort((frs, views, clips))[:max_frames]
     seq = clips.astype(np.int64) * (int(views.max()) + 1 if len(views) else 1) + views
     res: Dict[str, Any] = {"camera": {k: float(mc[k]) for k in keys}, "split": split, "protocol": protocol, "n_frames": int(order.shape[0]),
                            "n_clips": int(np.unique(clips[order]).shape[0]),
-                           "n_sequences": int(np.unique(seq[order]).shape[0]), "max_jump_m": max_jump}
+                           "n_sequences": int(np.unique(seq[order]).shape[0]), "max_jump_m": max_jump,
+                           **{k: v for k, v in bones_info.items() if k != "calibration"},
+                           "calibration": bones_info["calibration"]}
     if resequence:
         # every frame takes its sequence's first body, root position and heading (the DOF
         # `place` sets); pitch, roll and joint angles stay the frame's. Computed once; the
         # depth is rendered per batch (holding every image would take ~0.9 MB a frame).
         from ..render.raster import render
-        from ..skeleton.definition import Skeleton
 
         first: Dict[int, int] = {}
         for i in order:
@@ -69,14 +80,18 @@ def evaluate_tracking(model: Estimator, dataset: Path, split: str = "test", prot
         q_all = qs[torch.as_tensor(order)]
         q_all[:, 0:3], q_all[:, 4] = qs[f0, 0:3], qs[f0, 4]
         bones_all = ds.bones[f0]
+        given_all = given[f0]
         joints_all = Skeleton.default().joints(q_all.double(), bones_all.double()).float()
 
     def batch(k: int) -> Dict[str, Tensor]:
         """Frames `order[k: k + 64]`."""
         if not resequence:
-            return ds.batch(order[k: k + 64])
+            b = ds.batch(order[k: k + 64])
+            b["given"] = given[torch.as_tensor(order[k: k + 64])]
+            return b
         q, bones = q_all[k: k + 64], bones_all[k: k + 64]
-        return {"depth": render(q, bones, ds.camera)[0], "q": q, "bones": bones, "joints": joints_all[k: k + 64]}
+        return {"depth": render(q, bones, ds.camera)[0], "q": q, "bones": bones, "joints": joints_all[k: k + 64],
+                "given": given_all[k: k + 64]}
 
     res["resequenced"] = bool(resequence)
     modes = [("single_frame", -1)] + [(f"tracking_reinit_{n}" if n > 0 else "tracking", int(n)) for n in reinit_every]
@@ -93,9 +108,10 @@ def evaluate_tracking(model: Estimator, dataset: Path, split: str = "test", prot
                     q_prev, prev_seq, n_tracked = None, c, 0
                 x = b["depth"][i: i + 1]
                 t0 = time.perf_counter()
-                q, J = model(x, q_prev)
+                gb = b["given"][i]
+                q, J = model(x, q_prev, gb)
                 if q_prev is not None and float((q[0, :3] - q_prev[0, :3]).norm()) > max_jump:
-                    q, J = model(x, None)
+                    q, J = model(x, None, gb)
                     n_reinit += 1
                     n_tracked = 0
                 elif q_prev is not None:

@@ -143,6 +143,10 @@ def per_joint_table(metrics: Mapping[str, Any], title: str = "") -> str:
               f"under 6 cm: {metrics.get('frac_under_6cm', float('nan')):.3f}   "
               f"bone length error: {metrics.get('bone_length_error_cm', float('nan')):.2e} cm   "
               f"frames: {metrics.get('n_frames')}"]
+    if metrics.get("bones"):
+        from ..evaluation.metrics import bones_text
+
+        lines.append(bones_text(metrics))
     return "\n".join(lines) + "\n"
 
 
@@ -218,9 +222,9 @@ def _fit_and_test(cfg: DictConfig, ckpt_path: Optional[Path], out_dir: Path, t_s
     val = trainer.validate(module, datamodule) if datamodule.dataset("val") is not None else None
     test = trainer.test(module, datamodule) if cfg.get("test_after_fit", True) else None
     primary = test if test is not None else (val or {})
-    from ..evaluation.metrics import METRIC_KEYS
+    from ..evaluation.metrics import BONES_KEYS, METRIC_KEYS
 
-    result.update({k: primary[k] for k in METRIC_KEYS if k in primary})
+    result.update({k: primary[k] for k in METRIC_KEYS + BONES_KEYS if k in primary})
     result.update({
         "protocol": datamodule.protocol,
         "test": test, "val": val,

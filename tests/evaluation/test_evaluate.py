@@ -123,3 +123,32 @@ def test_split_all_scores_every_frame(run, tmp_path):
     r = evaluate(cfg, overrides=["split=all"])
     frames = result["dataset"]["frames"]
     assert r["split"] == "all" and r["n_frames"] == sum(frames.values()) and r["n_frames"] > result["test"]["n_frames"]
+
+
+def test_bones_are_calibrated_from_t_pose_frames_with_the_true_bones_figure_beside(run, tmp_path):
+    from cascade_torch.evaluation.evaluate import evaluate
+
+    root, out, result = run
+    t = result["test"]
+    assert t["bones"] == "calibrated" and result["bones"] == "calibrated"
+    assert t["mean_joint_error_cm_true_bones"] == t["true_bones"]["mean_joint_error_cm"]
+    assert t["mean_joint_error_cm"] != t["mean_joint_error_cm_true_bones"]
+    assert 0.0 < t["calibration_bone_error_cm"] < 3.0
+    cal = t["calibration"]
+    assert cal["method"] == "height_scaled_default_body" and cal["bodies"] == t["n_frames"] and cal["train_bodies"] > 2
+    # the model keeps the bones it is given exact (the angle objectives)
+    assert t["bone_length_error_cm"] < 1e-4
+    # what ../shared/checks/accuracy reads from metrics.json
+    m = json.loads((out / "metrics.json").read_text())["test"]
+    assert KEYS | {"mean_joint_error_cm_true_bones", "calibration_bone_error_cm", "bones"} <= set(m)
+    # evaluate gives the run's figures to the bit, calibration included
+    r = evaluate(_compose("evaluate", root, tmp_path / "ev", f"checkpoint={out / 'model.safetensors'}"))
+    assert r["mean_joint_error_cm"] == t["mean_joint_error_cm"] and r["bones"] == "calibrated"
+    assert r["calibration_bone_error_cm"] == t["calibration_bone_error_cm"]
+    # a dataset without calibration frames (as built before them): the true bones, and it says so
+    over = ["data.calibration=false"]
+    r = evaluate(_compose("evaluate", root, tmp_path / "old", f"checkpoint={out / 'model.safetensors'}", *over),
+                 overrides=over)
+    assert r["bones"] == "true" and "no T-pose calibration frames" in r["calibration"]["reason"]
+    assert r["mean_joint_error_cm"] == r["mean_joint_error_cm_true_bones"] == t["mean_joint_error_cm_true_bones"]
+    assert "calibration_bone_error_cm" not in r

@@ -83,3 +83,19 @@ def test_group_errors(skel):
     g = group_errors_cm(pred, gt, skel)
     assert g["right_arm"] == 0.0 and g["left_arm"] > 0.0
     assert per_frame_errors(pred, gt).shape == (2,)
+
+
+def test_bone_length_error_against_the_bones_the_model_was_given():
+    from cascade_torch.evaluation.metrics import pose_metrics
+    from cascade_torch.skeleton.body import BodySampler
+    from cascade_torch.skeleton.definition import Skeleton
+
+    sk = Skeleton.default()
+    true_b, given = BodySampler(seed=1).sample(4), BodySampler(seed=2).sample(4)
+    q = torch.randn(4, 38) * 0.2
+    gt = sk.joints(q.double(), true_b.double()).float()
+    pred = sk.joints(q.double(), given.double()).float()
+    vs_truth = pose_metrics(pred, gt, sk, pred_q=q, bones=given)["bone_length_error_cm"]
+    vs_given = pose_metrics(pred, gt, sk, pred_q=q, bones=given, ref_bones=given)["bone_length_error_cm"]
+    # the prediction keeps the given (estimated) bones exactly; against the truth it is off
+    assert vs_given < 1e-9 < 0.1 < vs_truth
