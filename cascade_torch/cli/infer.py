@@ -21,6 +21,7 @@ SPEC = {
     "camera": (optional_str, None),
     **{f"camera.{k}": ((int if k in ("width", "height") else float), None) for k in CAMERA_KEYS},
     "background": (optional_str, None),
+    "calibrate": (optional_str, None),
     "units": (str, "auto"),
     "near": (lambda v: None if v in ("null", "") else float(v), None),
     "far": (lambda v: None if v in ("null", "") else float(v), None),
@@ -64,7 +65,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                                 background=Path(a["background"]) if a["background"] else None, units=a["units"],
                                 near=a["near"], far=a["far"], min_pixels=a["min_pixels"], overlay=a["overlay"],
                                 video=a["video"], fps=a["fps"], max_jump=a["max_jump"],
-                                reinit_every=a["reinit_every"], progress=a["progress"], floor=a["floor"])
+                                reinit_every=a["reinit_every"], progress=a["progress"], floor=a["floor"],
+                                calibrate=Path(a["calibrate"]) if a["calibrate"] else None)
             for n in res["notes"]:
                 print(f"note: {n}", file=sys.stderr)
     except expected_errors() as e:  # bad file, truncated, empty, damaged: one line, no traceback

@@ -3,7 +3,7 @@
     python -m cascade_torch.infer model=FILE input=PATH out=DIR [tracking=false]
         [camera=NAME] [camera.fx=.. camera.fy=.. camera.cx=.. camera.cy=..]
         [background=FILE] [floor=true] [units=auto] [near=..] [far=..] [min_pixels=300]
-        [overlay=true] [video=false] [fps=30]
+        [overlay=true] [video=false] [fps=30] [calibrate=T_POSE_FILE]
 
 `camera=NAME` runs the model at the intrinsics of a preset of `conf/camera/` (kinect_v1,
 kinect_v2, half_res, azure_nfov, azure_wfov, realsense_d435, realsense_d435_720p, orbbec);
@@ -21,7 +21,11 @@ model runs on it. Outputs in `out`: `joints.json` (per frame: file, person flag,
 q, joints in metres, camera frame), `joints.csv` (one row per frame, x/y/z per
 joint), `overlays/NNNNNN.png` (skeleton over the colour-mapped depth) and, with
 `video=true`, `overlay.mp4`. A frame without a person gets a `"person": false`
-record. With `tracking=true` each frame starts from the previous frame's estimate
+record. `calibrate=T_POSE_FILE` (one or more depth frames of the person standing in a
+T-pose, facing the camera) estimates the person's bones once, as the paper's subject
+calibration; without it they are estimated from the recording's own frames (the
+height-scaled default body of their median foreground height); `joints.json` says which
+under "bones". With `tracking=true` each frame starts from the previous frame's estimate
 instead of the mean-shift A-pose (re-initialised after a frame without a person
 or when the root jumps by more than `max_jump` metres). `init_model=FILE` gives the
 frames without a previous pose (a track's first frame, restarts) to another model: a
@@ -151,7 +155,10 @@ class Estimator:
         self.joint_names: List[str] = list(meta["joint_names"])
         self.dof_names: List[str] = list(meta.get("dof_names", []))
         self.parents: List[int] = list(meta.get("parents", []))
+        self.bone_names: List[str] = list(meta.get("bone_names", []))
         self.start: Optional["Estimator"] = None
+        # the body every frame is estimated with (`set_bones`); None: the model's default body
+        self.bones: Optional[Tensor] = None
 
     def set_camera(self, camera: Dict[str, Any]) -> None:
         """Run at another camera (a dict with `CAMERA_KEYS`, see `resolve_camera`); also the start model's.
@@ -188,11 +195,92 @@ class Estimator:
                              f"{[self.camera[k] for k in keys]}")
         self.start = start
 
-    def __call__(self, depth: Tensor, q_init: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+    def set_bones(self, bones: Optional[Tensor]) -> None:
+        """Estimate every frame with this body (n_bones,) metres (None: the model's default body).
+
+        Raises:
+            InferError: a wrong shape or non-finite or non-positive values.
+        """
+        if bones is not None:
+            n = len(self.bone_names) if self.bone_names else int(bones.numel())
+            if bones.dim() != 1 or bones.shape[0] != n or not bool(torch.isfinite(bones).all()) \
+                    or not bool((bones > 0).all()):
+                raise InferError(f"bones must be ({n},) positive finite metres, got shape {list(bones.shape)}")
+            bones = bones.float().contiguous()
+        self.bones = bones
+        if self.start is not None:
+            self.start.set_bones(bones)
+
+    def __call__(self, depth: Tensor, q_init: Optional[Tensor] = None,
+                 bones: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+        """Estimate (q, joints) of `depth` (B, H, W), with `bones` or those of `set_bones`."""
+        b = self.bones if bones is None else bones
         with torch.no_grad():
             if q_init is None:
-                return self.start(depth) if self.start is not None else self.module(depth)
-            return self.module(depth, None, q_init)
+                return self.start(depth, None, b) if self.start is not None else self.module(depth, b)
+            return self.module(depth, b, q_init)
+
+
+# --------------------------------------------------------------------------- the person's bones
+# Sampled bodies rendered in a T-pose at the run camera, on which the height model is fitted
+# (`baselines.calibrate.fit_height_model`), and frames of a recording whose heights give the
+# estimate when no calibration file is given.
+HEIGHT_MODEL_BODIES = 64
+FRAMES_FOR_HEIGHT = 100
+
+
+def height_model(camera: Dict[str, Any]) -> Tensor:
+    """(n_bones, 2) height model of T-pose frames of sampled bodies (`BodySampler()`) rendered at `camera`.
+
+    The measured foreground height depends on the camera's height and resolution; fitting
+    the model on frames of the run camera removes that bias (seeded: the same every run).
+    """
+    from ..baselines.calibrate import fit_height_model, foreground_height, tpose_frames
+    from ..camera.pinhole import Camera
+
+    cam = Camera.from_dict({k: camera[k] for k in CAMERA_KEYS})
+    fr = tpose_frames(HEIGHT_MODEL_BODIES, seed=0, camera=cam)
+    return fit_height_model(foreground_height(fr["depth"], cam), fr["bones"])
+
+
+def estimate_bones(model: Estimator, depth: Sequence[np.ndarray], source: str,
+                   calibration: Optional[Path] = None) -> Tuple[Tensor, Dict[str, Any]]:
+    """The person's bones: the height-scaled default body of the median foreground height of `depth`.
+
+    Args:
+        model: the estimator (its camera and person check).
+        depth: person-only frames (H, W) float32 metres (`extract_foreground`), T-poses for
+            a calibration, any frames of the recording otherwise.
+        source: "calibration" or "frames", written into the record.
+        calibration: the calibration file, for the record.
+
+    Returns:
+        bones (n_bones,) float32 and the record `infer` writes under "bones".
+
+    Raises:
+        InferError: a calibration without a person in any of its frames.
+    """
+    from ..baselines.calibrate import bones_from_height, foreground_height
+    from ..camera.pinhole import Camera
+    from ..skeleton.definition import Skeleton
+
+    sk = Skeleton.default()
+    cam = model.camera
+    x = [torch.from_numpy(d).unsqueeze(0) for d in depth]
+    x = [t for t in x if model.person(t)]
+    rec: Dict[str, Any] = {"source": source, "method": "height_scaled_default_body"}
+    if calibration is not None:
+        rec["file"] = str(calibration)
+    if not x:
+        if source == "calibration":
+            raise InferError(f"calibrate={calibration}: no person found in its {len(depth)} frame(s)")
+        rec.update(source="default", reason="no frame of the recording shows a person")
+        return sk.default_bones(), rec
+    h = foreground_height(torch.cat(x), Camera.from_dict({k: cam[k] for k in CAMERA_KEYS}))
+    med = h.median().reshape(1)
+    bones = bones_from_height(med, sk, height_model(cam))[0]
+    rec.update(frames=len(x), height_m=round(float(med[0]), 4))
+    return bones, rec
 
 
 # --------------------------------------------------------------------------- main loop
@@ -200,12 +288,17 @@ def run_inference(model: Estimator, inputs: Sequence[Path], out: Path, tracking:
                   background: Optional[Path] = None, units: str = "auto", near: Optional[float] = None,
                   far: Optional[float] = None, min_pixels: int = 300, overlay: bool = True, video: bool = False,
                   fps: float = 30.0, max_jump: float = 0.5, reinit_every: int = 0, progress: bool = True,
-                  floor: bool = True) -> Dict[str, Any]:
+                  floor: bool = True, calibrate: Optional[Path] = None) -> Dict[str, Any]:
     """Estimate poses for every frame of `inputs`; write JSON, CSV, overlays (and an MP4).
 
     Without a `background` frame the person is cut from the scene by `extract_foreground`:
     with `floor`, the floor plane is removed first (RANSAC), then depth range, depth
     discontinuities and the connected component that looks like a person.
+
+    The person's bones are estimated once and used for every frame (`estimate_bones`):
+    from the T-pose frame(s) of `calibrate` (the paper's subject calibration), else from
+    up to `FRAMES_FOR_HEIGHT` evenly spaced frames of the recording itself; `joints.json`
+    says which under "bones" (the model's default body only where no frame shows a person).
 
     Returns:
         summary dict: frames, frames with a person, notes, timing, output paths.
@@ -235,6 +328,25 @@ def run_inference(model: Estimator, inputs: Sequence[Path], out: Path, tracking:
         notes += f.notes + ([note] if note else [])
         for t in range(dep.shape[0]):
             frames.append((p, t, dep[t]))
+    def person_only(d: np.ndarray) -> Any:
+        return extract_foreground(d, near, far, background=bg, min_pixels=min_pixels, fx=float(cam["fx"]),
+                                  floor=floor, fy=float(cam["fy"]), cx=float(cam["cx"]), cy=float(cam["cy"]))
+
+    if calibrate is not None:
+        cf = read_depth(calibrate, units=units)
+        cdep, note = fit_to_camera(cf.depth, (H, W), calibrate)
+        notes += cf.notes + ([note] if note else [])
+        fgs = [person_only(cdep[t]) for t in range(cdep.shape[0])]
+        bones, bones_rec = estimate_bones(model, [g.depth for g in fgs if g.person], "calibration", calibrate)
+    else:
+        pick = np.unique(np.linspace(0, len(frames) - 1, min(FRAMES_FOR_HEIGHT, len(frames))).round().astype(int)) \
+            if frames else np.zeros(0, dtype=int)
+        fgs = [person_only(frames[int(k)][2]) for k in pick]
+        bones, bones_rec = estimate_bones(model, [g.depth for g in fgs if g.person], "frames")
+    model.set_bones(bones)
+    bones_rec["values"] = [round(float(v), 5) for v in bones.tolist()]
+    if model.bone_names:
+        bones_rec["names"] = model.bone_names
     ov_dir = out / "overlays"
     if overlay or video:
         ov_dir.mkdir(exist_ok=True)
@@ -259,8 +371,7 @@ def run_inference(model: Estimator, inputs: Sequence[Path], out: Path, tracking:
     t_model = 0.0
     n_model = 0
     for i, (p, t, d) in enumerate(tqdm(frames, desc="infer", unit="frame", disable=not progress)):
-        fg = extract_foreground(d, near, far, background=bg, min_pixels=min_pixels, fx=float(cam["fx"]),
-                                floor=floor, fy=float(cam["fy"]), cx=float(cam["cx"]), cy=float(cam["cy"]))
+        fg = person_only(d)
         x = torch.from_numpy(fg.depth).unsqueeze(0)
         # both must find the person: the extraction (enough pixels in one component) and the
         # model's own check (foreground grid points at a depth the camera measures)
@@ -306,7 +417,7 @@ def run_inference(model: Estimator, inputs: Sequence[Path], out: Path, tracking:
         os.replace(tmp_vid, vid_path)
     doc = {"model": model.meta.get("checkpoint", {}), "camera": cam, "joint_names": model.joint_names,
            "dof_names": model.dof_names, "units": "metres, camera frame (x right, y down, z forward)",
-           "tracking": tracking, "notes": notes, "frames": records}
+           "tracking": tracking, "bones": bones_rec, "notes": notes, "frames": records}
     atomic_write(out / "joints.json", lambda tmp: Path(tmp).write_text(json.dumps(doc, indent=1)))
     buf = io.StringIO()
     w = csv.writer(buf)
@@ -316,7 +427,8 @@ def run_inference(model: Estimator, inputs: Sequence[Path], out: Path, tracking:
         w.writerow([r["index"], r["file"], r["frame_in_file"], int(r["person"])] + vals)
     atomic_write(out / "joints.csv", lambda tmp: Path(tmp).write_text(buf.getvalue()))
     summary = {"frames": len(records), "with_person": sum(r["person"] for r in records),
-               "ms_per_estimate": 1e3 * t_model / max(n_model, 1), "tracking": tracking, "notes": notes,
+               "ms_per_estimate": 1e3 * t_model / max(n_model, 1), "tracking": tracking,
+               "bones": {k: v for k, v in bones_rec.items() if k not in ("values", "names")}, "notes": notes,
                "json": str(out / "joints.json"), "csv": str(out / "joints.csv"),
                "overlays": str(ov_dir) if overlay else None,
                "video": str(vid_path) if (video and vid_path.exists()) else None}

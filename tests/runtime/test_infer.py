@@ -192,12 +192,14 @@ def test_infer_at_another_camera(setup, tmp_path, capsys):
         doc = json.loads((out / "joints.json").read_text())
         assert doc["camera"]["width"] == 640 and doc["frames"][0]["person"] is True
         outs.append(np.asarray(doc["frames"][0]["joints"]))
+        assert doc["bones"]["source"] == "frames"
     assert np.array_equal(outs[0], outs[1])
-    # the eager model at that camera gives the same joints
+    # the eager model at that camera, given the bones infer estimated, gives the same joints
     m = synthetic_model(1, 2, 1, n_trees=3, max_depth=6, n_features=32, n_samples=300, seed=11)
     m.set_camera(cam["fx"], cam["fy"], cam["cx"], cam["cy"], 480, 640)
     with torch.no_grad():
-        _, J = m(torch.from_numpy(np.where(d[0] < 50, d[0], 100.0).astype(np.float32)).unsqueeze(0))
+        _, J = m(torch.from_numpy(np.where(d[0] < 50, d[0], 100.0).astype(np.float32)).unsqueeze(0),
+                 torch.tensor(doc["bones"]["values"]))
     assert np.abs(outs[0] - J[0].numpy()).max() < 1e-4
     code, _, err = run([f"model={ts}", f"input={inp}", f"out={tmp_path / 'o9'}", "camera=nope"], capsys)
     assert code == 2 and "not a preset" in err
@@ -224,3 +226,53 @@ def test_empty_nan_inf_zero_and_centimetre_frames_say_person_false(setup, tmp_pa
         assert json.loads((tmp_path / "cm" / "joints.json").read_text())["frames"][0]["person"] is False
     else:
         assert code == 2 and "error:" in err
+
+
+def test_bones_from_a_t_pose_calibration_or_from_the_frames_never_silently_the_default(setup, tmp_path, capsys):
+    from cascade_torch.baselines.calibrate import tpose_frames
+    from cascade_torch.camera.pinhole import Camera
+    from cascade_torch.skeleton.body import BodySampler
+
+    model, ts, inp, d = setup
+    cam = Camera.from_dict(model.camera_dict)
+    tall = tpose_frames(1, seed=8, camera=cam, sampler=BodySampler(height=(1.92, 1.92), seed=1))
+    tfile = tmp_path / "tpose.npy"
+    t0 = tall["depth"][0].numpy()
+    np.save(tfile, np.where(t0 < 50, t0, 0).astype(np.float32))
+    docs = {}
+    for name, extra in (("frames", []), ("calibration", [f"calibrate={tfile}"])):
+        out = tmp_path / name
+        code, stdout, err = run([f"model={ts}", f"input={inp}", f"out={out}", "overlay=false"] + extra, capsys)
+        assert code == 0, err
+        docs[name] = json.loads((out / "joints.json").read_text())
+        b = docs[name]["bones"]
+        assert b["source"] == name and b["method"] == "height_scaled_default_body"
+        assert json.loads(stdout.strip().splitlines()[-1])["bones"]["source"] == name
+        assert len(b["values"]) == 24 and b["names"][0].endswith("_length")
+    cal = docs["calibration"]["bones"]
+    assert cal["file"] == str(tfile) and cal["frames"] == 1
+    # the calibrated body is the tall one: its height and its bones, not the default adult's
+    assert abs(cal["height_m"] - 1.92) < 0.08
+    got = torch.tensor(cal["values"])
+    err_cal = (got - tall["bones"][0]).abs()[:12].mean()
+    err_default = (model.default_bones - tall["bones"][0]).abs()[:12].mean()
+    assert err_cal < 0.5 * err_default
+    # the bones are used for every frame: the joints follow from them
+    rec = docs["calibration"]["frames"][0]
+    with torch.no_grad():
+        x = torch.from_numpy(np.where(d[0] < 50, d[0], 100.0).astype(np.float32)).unsqueeze(0)
+        _, J = Estimator(ts)(x, None, got)
+    assert np.abs(np.asarray(rec["joints"]) - J[0].numpy()).max() < 1e-4
+    # a calibration file without a person is an error; a recording without one says "default"
+    empty = tmp_path / "empty.npy"
+    np.save(empty, np.zeros(d[0].shape, np.float32))
+    code, _, err = run([f"model={ts}", f"input={inp}", f"out={tmp_path / 'x'}", f"calibrate={empty}"], capsys)
+    assert code == 2 and "no person" in err
+    nobody = tmp_path / "nobody"
+    nobody.mkdir()
+    np.save(nobody / "a.npy", np.zeros(d[0].shape, np.float32))
+    code, _, err = run([f"model={ts}", f"input={nobody}", f"out={tmp_path / 'y'}", "overlay=false"], capsys)
+    assert code == 0, err
+    assert json.loads((tmp_path / "y" / "joints.json").read_text())["bones"]["source"] == "default"
+    with pytest.raises(InferError, match="positive finite"):
+        Estimator(ts).set_bones(torch.zeros(24))
