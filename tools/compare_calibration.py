@@ -30,7 +30,7 @@ from cascade_torch.baselines.body_parts import BodyPartPoseEstimator, fit_part_c
 from cascade_torch.baselines.calibrate import calibrate, fit_length_model, length_errors_cm
 from cascade_torch.data.dataset import DepthDataset
 from cascade_torch.evaluation.metrics import pose_metrics
-from cascade_torch.evaluation.scoring import _body_table, calibration_bones, predict
+from cascade_torch.evaluation.scoring import calibration_bones, predict, split_bodies
 from cascade_torch.skeleton.definition import Skeleton
 from cascade_torch.training.datamodule import DepthDataModule
 from cascade_torch.training.loading import load_model
@@ -68,7 +68,7 @@ def main(argv: List[str]) -> Dict[str, Any]:
 
     # the paper's calibration: a T-pose body-part forest on training bodies
     t0 = time.perf_counter()
-    t_uniq, _, t_bones = _body_table(train)
+    t_uniq, _, t_bones = split_bodies(train)
     pick = np.unique(np.linspace(0, t_uniq.shape[0] - 1, min(n_train, t_uniq.shape[0])).round().astype(np.int64))
     tb = train.calibration_batch(t_uniq[pick])
     radius = 120.0 * float(ds.camera.fx) / KINECT_V2_FX
@@ -79,7 +79,7 @@ def main(argv: List[str]) -> Dict[str, Any]:
     lm = fit_length_model(est, tb["depth"], t_bones[torch.as_tensor(pick)], sk, ds.camera, joints=fitted["joints"])
     fit_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    uniq, inverse, true_b = _body_table(ds)
+    uniq, inverse, true_b = split_bodies(ds)
     got = torch.stack([calibrate(ds.calibration_batch(uniq[i:i + 1])["depth"], ds.camera, est, sk, model=lm)
                        for i in range(uniq.shape[0])])
     e = length_errors_cm(got, true_b)

@@ -349,10 +349,14 @@ def fit_height_model(heights: Tensor, bones: Tensor, ridge: float = 1e-6) -> Ten
                                f"got {list(bones.shape)}")
     if not (bool(torch.isfinite(h).all()) and bool((h > 0).all()) and bool(torch.isfinite(bones).all())):
         raise CalibrationError("heights must be positive and finite and bones finite")
-    A = torch.stack([h, torch.ones_like(h)], 1)
-    lam = ridge * float((h * h).sum())
-    reg = torch.diag(torch.tensor([lam, 0.0], dtype=torch.float64))
-    sol = torch.linalg.solve(A.t() @ A + reg, A.t() @ bones.double())  # (2, n_bones)
+    # the normal equations from correctly rounded sums: a BLAS reduction over the subjects
+    # would round differently with another thread count (and so change the bones' bits)
+    hs, b = h.tolist(), bones.double()
+    s_hh, s_h, n = math.fsum(v * v for v in hs), math.fsum(hs), float(len(hs))
+    AtA = torch.tensor([[s_hh * (1.0 + ridge), s_h], [s_h, n]], dtype=torch.float64)
+    rhs = torch.tensor([[math.fsum(v * w for v, w in zip(hs, col)), math.fsum(col)] for col in b.t().tolist()],
+                       dtype=torch.float64)  # (n_bones, 2)
+    sol = torch.linalg.solve(AtA, rhs.t())  # (2, n_bones)
     return sol.t().contiguous().float()
 
 

@@ -75,8 +75,14 @@ def _body_heights(ds: Any, bodies: np.ndarray, chunk: int = 256) -> Tensor:
     return torch.cat(out) if out else torch.zeros(0)
 
 
-def _body_table(ds: Any) -> Tuple[np.ndarray, np.ndarray, Tensor]:
-    """Bodies of a split: unique calibration indices, each frame's position among them, their true bones."""
+def split_bodies(ds: Any) -> Tuple[np.ndarray, np.ndarray, Tensor]:
+    """The bodies of a split (a `DepthDataset` with calibration frames).
+
+    Returns:
+        bodies: (K,) int64 calibration frame of each body, increasing. inverse: (N,) each
+        frame's position in `bodies`. bones: (K, n_bones) float32 true bones of each body
+        (those of its first frame).
+    """
     bodies = ds.bodies.numpy()
     uniq, first, inverse = np.unique(bodies, return_index=True, return_inverse=True)
     return uniq, inverse, ds.bones[torch.as_tensor(first)]
@@ -102,7 +108,8 @@ def calibration_bones(dataset: Any, skeleton: Any) -> Tuple[Optional[Tensor], Di
         `calibration_max_length_error_cm`, `calibration` (method, bodies, training bodies),
         else `calibration` with the reason.
     """
-    from ..baselines.calibrate import bones_from_height, fit_height_model, length_errors_cm
+    from ..baselines.calibrate import bones_from_height, fit_height_model
+    from ..skeleton.definition import LENGTH_NAMES
 
     if not getattr(dataset, "has_calibration", False):
         return None, {"bones": "true", "calibration": {
@@ -115,7 +122,7 @@ def calibration_bones(dataset: Any, skeleton: Any) -> Tuple[Optional[Tensor], Di
     model_h = None
     train = DepthDataset(dataset.path, split="train", protocol=dataset.protocol, verify="none")
     if len(train):
-        t_uniq, _, t_bones = _body_table(train)
+        t_uniq, _, t_bones = split_bodies(train)
         pick = np.unique(np.linspace(0, t_uniq.shape[0] - 1, min(CALIBRATION_TRAIN_BODIES, t_uniq.shape[0]))
                          .round().astype(np.int64))
         if pick.shape[0] >= 2:
@@ -126,7 +133,7 @@ def calibration_bones(dataset: Any, skeleton: Any) -> Tuple[Optional[Tensor], Di
                 info["train_bodies"] = int(ok.sum())
     if model_h is None:
         info["note"] = "fewer than 2 training bodies: default bones scaled by height / default height"
-    uniq, inverse, true_b = _body_table(dataset)
+    uniq, inverse, true_b = split_bodies(dataset)
     h = _body_heights(dataset, uniq)
     est = bones_from_height(h, skeleton, model_h)
     # a calibration frame without foreground (none in rendered data) keeps the default body
@@ -134,11 +141,14 @@ def calibration_bones(dataset: Any, skeleton: Any) -> Tuple[Optional[Tensor], Di
     info["bodies"] = int(uniq.shape[0])
     info["no_foreground"] = int((h <= 0).sum())
     info["height_model"] = model_h.tolist() if model_h is not None else None
-    e = length_errors_cm(est, true_b)
+    from .metrics import exact_mean
+
+    nl = len(LENGTH_NAMES)
+    err = (est.double() - true_b.double()).abs() * 100.0
     return est[torch.as_tensor(inverse)].contiguous(), {
-        "bones": "calibrated", "calibration_bone_error_cm": e["length_error_cm"],
-        "calibration_radius_error_cm": e["radius_error_cm"],
-        "calibration_max_length_error_cm": e["max_length_error_cm"], "calibration": info}
+        "bones": "calibrated", "calibration_bone_error_cm": exact_mean(err[:, :nl]),
+        "calibration_radius_error_cm": exact_mean(err[:, nl:]),
+        "calibration_max_length_error_cm": float(err[:, :nl].max()), "calibration": info}
 
 
 def evaluate_model(model: Any, dataset: Any, skeleton: Any = None, batch_size: int = 256,

@@ -80,6 +80,8 @@ ADDED_KEYS: Dict[str, Any] = {
     "model.cascade.init_height_offset": 0.14,
     "model.cascade.init_depth_offset": 0.1,
     "learner.block_depth": None,
+    # the calibration frames sit beside the frames and leave their bytes and the fit unchanged
+    "data.calibration": True,
 }
 
 
