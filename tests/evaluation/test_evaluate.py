@@ -152,3 +152,19 @@ def test_bones_are_calibrated_from_t_pose_frames_with_the_true_bones_figure_besi
     assert r["bones"] == "true" and "no T-pose calibration frames" in r["calibration"]["reason"]
     assert r["mean_joint_error_cm"] == r["mean_joint_error_cm_true_bones"] == t["mean_joint_error_cm_true_bones"]
     assert "calibration_bone_error_cm" not in r
+
+
+def test_calibrated_bones_do_not_depend_on_the_thread_count(run):
+    from cascade_torch.data.dataset import DepthDataset
+    from cascade_torch.evaluation.scoring import calibration_bones
+    from cascade_torch.skeleton.definition import Skeleton
+
+    _, _, result = run
+    ds = DepthDataset(result["dataset"]["path"], split="test")
+    outs = []
+    for n in (1, 3):
+        torch.set_num_threads(n)
+        outs.append(calibration_bones(ds, Skeleton.default()))
+    torch.set_num_threads(1)
+    assert torch.equal(outs[0][0], outs[1][0])
+    assert outs[0][1]["calibration_bone_error_cm"] == outs[1][1]["calibration_bone_error_cm"]
