@@ -367,6 +367,7 @@ DATA: Dict[str, Constraint] = {
     "on_error": (Options(("stop", "skip")),),
     "verify": (Options(("none", "quick", "full")),),
     "scene": (Options(("room",)), None),
+    "truncate": (Real(0.0, 1.0, unit=" (the probability that a frame is cut by an image border)"), None),
 }
 """`data` (conf/data/*.yaml), read by `data.build` and checked by `train` / `evaluate`."""
 

@@ -23,8 +23,10 @@
    does not fit at the near end of the distance range the range starts at the
    nearest depth where it fits;
 4. frames are rendered in batches of `data.batch_size` (optionally with Kinect
-   v2 noise, `data.noise`) and streamed to a `DatasetWriter`, which publishes
-   the folder atomically (an interrupted build leaves nothing).
+   v2 noise, `data.noise`; in a room, `data.scene`; with a share `data.truncate`
+   of the frames cut by an image border, `render.truncate`) and streamed to a
+   `DatasetWriter`, which publishes the folder atomically (an interrupted build
+   leaves nothing).
 
 Clips are read and retargeted one ahead in a loader thread (`data.prefetch`);
 rendering runs in this process with `data.threads` torch threads, or in
@@ -253,6 +255,7 @@ def _settings(cfg: DictConfig) -> Dict[str, Any]:
     s["source"] = d["source"]
     s["noise"] = d.get("noise")
     s["scene"] = d.get("scene")
+    s["truncate"] = d.get("truncate")
     s["threads"], s["workers"], s["prefetch"] = d["threads"], d["workers"], d["prefetch"]
     s["on_error"] = d["on_error"]  # what to do with a clip that cannot be read: stop or skip
     return s
@@ -354,15 +357,17 @@ class _RenderWorker:
     """Renders and encodes batches; lives in the builder process or in each pool worker."""
 
     def __init__(self, camera: Mapping[str, float], noise_cfg: Any, threads: Optional[int],
-                 scene: Optional[str] = None) -> None:
+                 scene: Optional[str] = None, truncate: Optional[float] = None) -> None:
         from ..render.raster import DepthRenderer
 
         if threads:
             torch.set_num_threads(threads)
         self.camera = Camera.from_dict(dict(camera))
-        self.renderer = DepthRenderer(self.camera, BodyModel(Skeleton.default()))
+        self.skeleton = Skeleton.default()
+        self.renderer = DepthRenderer(self.camera, BodyModel(self.skeleton))
         self.noise = _noise_model(noise_cfg)
         self.scene = scene
+        self.truncate = truncate
 
     def __call__(self, q: Tensor, bones: Tensor, noise_seed: int, floor_y: Optional[Tensor] = None
                  ) -> Tuple[Dict[str, Any], int]:
@@ -374,6 +379,15 @@ class _RenderWorker:
 
             g_room = torch.Generator().manual_seed(noise_seed + 500_000_003)  # its own stream
             depth, labels = add_room(depth, labels, room_depth(self.camera, q[:, 0:3], floor_y, g_room))
+        if self.truncate:
+            # last: the image border cuts the room and the sensor noise alike
+            from ..render.truncate import truncate_views
+
+            g_cut = torch.Generator().manual_seed(noise_seed + 700_000_001)  # its own stream
+            names = self.skeleton.joint_names
+            joints = self.skeleton.joints(q.to(torch.float64), bones.to(torch.float64))
+            depth, labels = truncate_views(depth, labels, joints, self.camera, float(self.truncate), g_cut,
+                                           names.index("upperback"), [names.index("ltibia"), names.index("rtibia")])
         enc = encode_frames(depth, labels)
         y0, x0, h, w = (enc["bbox"][:, i] for i in range(4))
         H, W = depth.shape[1:]
@@ -385,9 +399,9 @@ _WORKER: Optional[_RenderWorker] = None
 
 
 def _pool_init(camera: Mapping[str, float], noise_cfg: Any, threads: Optional[int],
-               scene: Optional[str] = None) -> None:
+               scene: Optional[str] = None, truncate: Optional[float] = None) -> None:
     global _WORKER
-    _WORKER = _RenderWorker(camera, noise_cfg, threads, scene)
+    _WORKER = _RenderWorker(camera, noise_cfg, threads, scene, truncate)
 
 
 def _pool_task(args: Tuple[Any, ...]) -> Tuple[Dict[str, Any], int]:
@@ -462,9 +476,10 @@ def _build(cfg: DictConfig, s: Dict[str, Any], t0: float) -> Dict[str, Any]:
 
             # spawn: a forked child would inherit torch's thread pools in an undefined state.
             pool = mp.get_context("spawn").Pool(n_workers, initializer=_pool_init,
-                                               initargs=(cam_dict, s["noise"], s["threads"], s["scene"]))
+                                               initargs=(cam_dict, s["noise"], s["threads"], s["scene"],
+                                                         s["truncate"]))
         else:
-            local = _RenderWorker(cam_dict, s["noise"], None, s["scene"])
+            local = _RenderWorker(cam_dict, s["noise"], None, s["scene"], s["truncate"])
         with writer:
             queue = _Queue()
 

@@ -21,6 +21,9 @@ _CACHE_VERSION = 1
 # Keys of the data config that do not change the frames: where they go, which split is read,
 # and the builder's parallelism (its output is the same for any number of workers / threads).
 _NOT_HASHED = ("path", "output", "protocol", "workers", "threads", "prefetch", "verify", "on_error")
+# Keys added after datasets were cached, left out of the hash while they are off (null), so
+# that the caches of configs that do not use them keep their names.
+_HASHED_WHEN_SET = ("truncate",)
 
 
 def _container(node: Any) -> Any:
@@ -42,7 +45,8 @@ def _container(node: Any) -> Any:
 def data_spec(data: Mapping[str, Any], camera: Optional[Mapping[str, Any]], body: Optional[Mapping[str, Any]],
               seed: int) -> Dict[str, Any]:
     """Everything that determines the frames of a built dataset, as plain JSON-able data."""
-    d = {k: v for k, v in _container(data).items() if k not in _NOT_HASHED}
+    d = {k: v for k, v in _container(data).items()
+         if k not in _NOT_HASHED and not (k in _HASHED_WHEN_SET and v is None)}
     src = d.get("source")
     if isinstance(src, dict) and src.get("kind") == "mocap" and src.get("root") is None:
         from ..data.sources import shared_data_dir

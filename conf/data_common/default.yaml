@@ -41,6 +41,10 @@ noise: null
 # under the feet, walls and boxes behind and beside at random distances; the labels stay
 # the person's; cascade_torch.render.scene).
 scene: null
+# Partial views: the probability that a frame is cut by an image border (half of them lose
+# the lower body below a row between chest and knees, half a band at a random border;
+# cascade_torch.render.truncate), or null for whole-body views only.
+truncate: null
 # A clip that cannot be read (or gives non-finite poses): stop the build naming it, or skip it.
 on_error: stop
 # Checksums of a cached dataset compared when a run opens it: full (every byte, once per run),

@@ -225,3 +225,20 @@ def test_room_scene_surrounds_the_person_and_keeps_labels(tmp_path):
     assert int((xa["labels"] > 0).sum() - person.sum()) <= 0.01 * int((xa["labels"] > 0).sum())
     with pytest.raises(B.BuildConfigError, match="scene"):
         B.build(_cfg(TINY + [f"data.output={tmp_path / 'x'}", "data.scene=garden"]))
+
+
+def test_truncated_views_cut_some_frames_and_keep_the_rest(tmp_path):
+    a, b = tmp_path / "plain", tmp_path / "cut"
+    B.build(_cfg(TINY + [f"data.output={a}", "seed=3"]))
+    B.build(_cfg(TINY + [f"data.output={b}", "seed=3", "data.truncate=0.5"]))
+    pa, pb = DepthDataset(a, split="all"), DepthDataset(b, split="all")
+    assert torch.equal(pa.q, pb.q) and torch.equal(pa.bones, pb.bones) and torch.equal(pa.joints, pb.joints)
+    xa, xb = pa.batch(np.arange(20)), pb.batch(np.arange(20))
+    kept = xb["depth"] < 50
+    # a truncated frame only loses pixels; the pixels it keeps are the whole view's
+    assert torch.equal(xb["depth"][kept], xa["depth"][kept])
+    assert torch.equal((xb["labels"] > 0), kept & (xa["labels"] > 0))
+    lost = ((xa["depth"] < 50) & ~kept).flatten(1).any(1)
+    assert 3 <= int(lost.sum()) <= 17
+    with pytest.raises(B.BuildConfigError, match="truncate"):
+        B.build(_cfg(TINY + [f"data.output={tmp_path / 'x'}", "data.truncate=1.5"]))

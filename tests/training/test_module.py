@@ -188,3 +188,10 @@ def test_reporting_learner_forwards_out_of_bag_fits():
     reg, oob = wrapped.fit_oob(x, y, seed=1)
     assert oob.shape == (64, 2) and reg(x).shape == (64, 2) and len(seen) == 2
     assert not hasattr(_ReportingLearner(LinearLearner(), lambda *a: None), "fit_oob")
+
+
+def test_spec_hash_leaves_out_truncate_while_it_is_off():
+    # data.truncate came after datasets were cached: off (null), the caches keep their names
+    a = spec_hash(data_spec(DATA, CAMERA, BODY, 3))
+    assert a == spec_hash(data_spec({**DATA, "truncate": None}, CAMERA, BODY, 3))
+    assert a != spec_hash(data_spec({**DATA, "truncate": 0.5}, CAMERA, BODY, 3))
