@@ -428,7 +428,8 @@ def extract_foreground(depth: np.ndarray, near: float = 0.5, far: float = 4.5,
                        background: Optional[np.ndarray] = None, margin: float = 0.05, jump: float = 0.1,
                        min_pixels: int = 300, body_depth: float = 0.8, fx: float = 365.5,
                        max_extent: float = 2.5, floor: bool = False, fy: Optional[float] = None,
-                       cx: Optional[float] = None, cy: Optional[float] = None) -> Foreground:
+                       cx: Optional[float] = None, cy: Optional[float] = None, join_rounds: int = 16,
+                       grow_rounds: int = 3) -> Foreground:
     """The person in one frame.
 
     Without `background`: pixels with `near <= depth <= far`, cut at depth
@@ -439,8 +440,13 @@ def extract_foreground(depth: np.ndarray, near: float = 0.5, far: float = 4.5,
     see `_pick_person`; no person if none fits), then every other component within
     two pixels of the person, not larger than it, up to `body_depth` in front of its
     median depth or half that behind (an arm in front of the torso, a leg stepping
-    back; not a box behind), and finally the one-pixel rims removed by the cut where
-    their depth fits. With `background` (an empty-scene frame, metres,
+    back; not a box behind; up to `join_rounds` rounds: chains of pieces), and finally
+    the surface grown into the pixels the cut removed (`_grow_surface`, up to
+    `grow_rounds` rounds: a pixel joins when a person pixel at most two pixels away has a
+    depth within `jump` of its own). The growth keeps what sensor noise scatters at
+    silhouettes and thin parts, such as the jittered and dropped pixels of a hand reaching
+    towards the camera, which the one-pixel rim added before lost (hand pixels in the mask
+    80.1 -> 95.2 % on 60 noisy renders, `tools/eval_foreground_hands.py`). With `background` (an empty-scene frame, metres,
     `BACKGROUND` where empty): pixels in range that are nearer than the scene by
     more than `margin` (+1 % of the depth, sensor noise grows with distance) or
     where the scene has no reading, cleaned by a 3x3 opening, then the same
@@ -460,6 +466,7 @@ def extract_foreground(depth: np.ndarray, near: float = 0.5, far: float = 4.5,
         max_extent: largest plausible person extent, metres.
         floor: remove the floor plane first (no background frame only).
         fy, cx, cy: the other intrinsics for `floor` (fy = fx and the image centre if None).
+        join_rounds: rounds of joining touching pieces. grow_rounds: rounds of surface growth.
 
     Returns:
         `Foreground`.
@@ -507,10 +514,9 @@ def extract_foreground(depth: np.ndarray, near: float = 0.5, far: float = 4.5,
     zmed = float(np.median(d[person]))
     # join touching components at a similar depth (a few rounds: chains of pieces)
     medians = {}
-    kernel = np.ones((3, 3), np.uint8)
     # the cut removes a pixel on each side of a discontinuity: pieces of one body lie 2 pixels apart
     reach = np.ones((5, 5), np.uint8)
-    for _ in range(4):
+    for _ in range(join_rounds):
         grown = cv2.dilate(person.astype(np.uint8), reach).astype(bool)
         touching = np.unique(lab[grown & cut & ~person])
         added = False
@@ -530,15 +536,70 @@ def extract_foreground(depth: np.ndarray, near: float = 0.5, far: float = 4.5,
         if not added:
             break
     if background is None:
-        grown = cv2.dilate(person.astype(np.uint8), kernel).astype(bool)
-        zs = d[person]
-        rim = grown & mask & ~person & (d >= zs.min() - jump) & (d <= zs.max() + jump)
-        person |= rim
+        person = _grow_surface(person, mask, d, jump, grow_rounds)
     n_px = int(person.sum())
     ok = n_px >= int(min_pixels)
     if not ok:
         person = np.zeros_like(person)
     return Foreground(np.where(person, d, np.float32(BACKGROUND)).astype(np.float32), person, ok, n_px)
+
+
+def _grow_surface(person: np.ndarray, mask: np.ndarray, d: np.ndarray, jump: float, rounds: int) -> np.ndarray:
+    """The person mask grown over depth-continuous pixels of `mask`.
+
+    A pixel of `mask` joins when some person pixel within two pixels (the 5 x 5
+    neighbourhood: a dropped pixel between two does not stop it) has a depth within
+    `jump` of its own; `rounds` times at most. The test is local, so a wall or a box
+    behind a silhouette (a step larger than `jump`) stays out, while the ragged band of
+    a noisy silhouette, pieces split off by flying pixels and a hand's pixels between
+    dropouts come back.
+
+    Args:
+        person: (H, W) bool. mask: (H, W) bool candidate pixels. d: (H, W) float32 metres.
+        jump: largest depth step between a pixel and its person neighbour, metres.
+        rounds: growth rounds (each reaches up to two pixels further).
+
+    Returns:
+        (H, W) bool, a superset of `person` within `person | mask`.
+    """
+    H, W = d.shape
+    P = 2
+    dp = np.pad(np.where(mask | person, d, np.float32(np.nan)), P, constant_values=np.nan)
+    cand = mask & ~person
+    out = person.copy()
+    for _ in range(rounds):
+        pp = np.pad(out, P)
+        add = np.zeros_like(out)
+        with np.errstate(invalid="ignore"):
+            for dy in range(-P, P + 1):
+                for dx in range(-P, P + 1):
+                    if dy == 0 and dx == 0:
+                        continue
+                    nb = pp[P + dy: P + dy + H, P + dx: P + dx + W]
+                    dz = dp[P + dy: P + dy + H, P + dx: P + dx + W]
+                    add |= nb & (np.abs(dz - d) <= jump)
+        add &= cand & ~out
+        if not add.any():
+            break
+        out |= add
+    return out
+
+
+def _curvature_factor(xs: np.ndarray, ys: np.ndarray, zs: np.ndarray, flat: float = 0.02) -> float:
+    """`min(1, rms / flat)^2` with rms the distance of the 3D points from their best plane.
+
+    A wall, a floor remnant or a box face lies in a plane up to the sensor's noise (a few
+    millimetres); a body is round (the torso's points lie 3-5 cm from their plane). At most
+    2,000 points (evenly spaced) are fitted.
+    """
+    P = np.stack([xs, ys, zs], 1)
+    if P.shape[0] > 2000:
+        P = P[:: -(-P.shape[0] // 2000)]
+    if P.shape[0] < 4:
+        return 1.0
+    sv = np.linalg.svd(P - P.mean(0), compute_uv=False)
+    rms = float(sv[-1]) / np.sqrt(P.shape[0])
+    return min(1.0, rms / flat) ** 2
 
 
 def _pick_person(lab: np.ndarray, stats: np.ndarray, d: np.ndarray, fx: float, max_extent: float,
@@ -547,8 +608,11 @@ def _pick_person(lab: np.ndarray, stats: np.ndarray, d: np.ndarray, fx: float, m
     is (a wall, or a person merged with the scene: no person rather than a wall's pose).
 
     The score is the metric area times the squared metric height times `1.1 - fill` (fill:
-    the share of its bounding box the component covers): tall, not box-shaped components win
-    over furniture (a box fills its bounding box) and over small pieces.
+    the share of its bounding box the component covers) times `_curvature_factor`: tall, not
+    box-shaped, not flat components win over furniture (a box fills its bounding box), over
+    pieces of walls (flat; with sensor noise the person falls apart into pieces, and a strip
+    of side wall, tall and not filling its box, beat them in 28 of 60 noisy rooms) and over
+    small pieces.
     """
     import cv2
 
@@ -564,7 +628,7 @@ def _pick_person(lab: np.ndarray, stats: np.ndarray, d: np.ndarray, fx: float, m
         xs, ys = (us - 0.5 * lab.shape[1]) / fx * zs, (vs - 0.5 * lab.shape[0]) / fx * zs
         w, h, dz = (float(np.subtract(*np.percentile(a, [98, 2]))) for a in (xs, ys, zs))
         fill = n / max(int(stats[c, cv2.CC_STAT_WIDTH]) * int(stats[c, cv2.CC_STAT_HEIGHT]), 1)
-        score = n * z * z * h * h * (1.1 - fill)
+        score = n * z * z * h * h * (1.1 - fill) * _curvature_factor(xs, ys, zs)
         if w <= max_extent and h <= max_extent and dz <= 0.5 * max_extent and score > best_area:
             best, best_area = c, score
     return best

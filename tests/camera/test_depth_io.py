@@ -200,3 +200,25 @@ def test_foreground_in_a_room_without_a_background_frame():
         p = person[i].numpy()
         assert not floor_mask(p, p < 50, cam.fx, cam.fy, cam.cx, cam.cy).any()
     assert tp / (tp + fn) > 0.95 and tp / (tp + fp) > 0.95
+
+
+def test_hands_reaching_towards_the_camera_stay_in_the_mask():
+    # issue 19: the foreground cut lost hands held towards the camera; with Kinect v2 noise
+    # their jittered and dropped pixels must come back (80.1 % of hand pixels in the mask
+    # before the surface growth, 95.2 % after, tools/eval_foreground_hands.py frames=60)
+    import importlib.util
+    from pathlib import Path
+
+    from cascade_torch.camera.pinhole import Camera
+
+    path = Path(__file__).resolve().parents[2] / "tools" / "eval_foreground_hands.py"
+    spec = importlib.util.spec_from_file_location("eval_foreground_hands", path)
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    cam = Camera(256, 212, 182.75, 182.75, 127.5, 105.5)
+    frames = tool.reaching_frames(12, 5, cam)
+    plain = tool.measure(frames, cam, "plain", 5)
+    noisy = tool.measure(frames, cam, "noise", 5)
+    assert plain["hand_pixel_recall"] > 0.99 and plain["person_precision"] > 0.99
+    assert noisy["hand_pixel_recall"] > 0.9 and noisy["frames_losing_half_a_hand"] <= 1
+    assert noisy["person_precision"] > 0.99
