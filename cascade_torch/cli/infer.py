@@ -26,6 +26,7 @@ SPEC = {
     "far": (lambda v: None if v in ("null", "") else float(v), None),
     "min_pixels": (int, 300),
     "floor": (as_bool, True),
+    "quality": (as_bool, True),
     "overlay": (as_bool, True),
     "video": (as_bool, False),
     "fps": (float, 30.0),
@@ -64,7 +65,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                                 background=Path(a["background"]) if a["background"] else None, units=a["units"],
                                 near=a["near"], far=a["far"], min_pixels=a["min_pixels"], overlay=a["overlay"],
                                 video=a["video"], fps=a["fps"], max_jump=a["max_jump"],
-                                reinit_every=a["reinit_every"], progress=a["progress"], floor=a["floor"])
+                                reinit_every=a["reinit_every"], progress=a["progress"], floor=a["floor"],
+                                quality=a["quality"])
             for n in res["notes"]:
                 print(f"note: {n}", file=sys.stderr)
     except expected_errors() as e:  # bad file, truncated, empty, damaged: one line, no traceback

@@ -3,7 +3,7 @@
     python -m cascade_torch.infer model=FILE input=PATH out=DIR [tracking=false]
         [camera=NAME] [camera.fx=.. camera.fy=.. camera.cx=.. camera.cy=..]
         [background=FILE] [floor=true] [units=auto] [near=..] [far=..] [min_pixels=300]
-        [overlay=true] [video=false] [fps=30]
+        [overlay=true] [video=false] [fps=30] [quality=true]
 
 `camera=NAME` runs the model at the intrinsics of a preset of `conf/camera/` (kinect_v1,
 kinect_v2, half_res, azure_nfov, azure_wfov, realsense_d435, realsense_d435_720p, orbbec);
@@ -18,7 +18,8 @@ or a (T, H, W) sequence each; see `depth_io`). Every frame is validated against 
 model's camera, its person is extracted (depth range + largest connected
 component, or subtraction of the empty-scene frame `background=FILE`), and the
 model runs on it. Outputs in `out`: `joints.json` (per frame: file, person flag,
-q, joints in metres, camera frame), `joints.csv` (one row per frame, x/y/z per
+q, joints in metres, camera frame, `in_view` per joint and `quality`, see
+`runtime.confidence`), `joints.csv` (one row per frame, x/y/z per
 joint), `overlays/NNNNNN.png` (skeleton over the colour-mapped depth) and, with
 `video=true`, `overlay.mp4`. A frame without a person gets a `"person": false`
 record. With `tracking=true` each frame starts from the previous frame's estimate
@@ -49,9 +50,14 @@ from ..camera.depth_io import extract_foreground, fit_to_camera, read_depth
 from ..evaluation.draw import (JOINT_RGB, colour_depth, draw_skeleton, project_joints, side_colours, to_bgr,
                                write_caption)
 from ..io.atomic import atomic_write
+from .confidence import BodyAgreement, joints_in_view
 from .export import META_FILE, ExportError, verify_archive
 
 CAMERA_KEYS = ("width", "height", "fx", "fy", "cx", "cy", "near", "far")
+# Frames whose bodies are rendered together for the quality figure: a render's fixed cost
+# is 14x a frame's share at 32 frames (2.3 against 33 ms per frame under load, 256 x 212).
+_QUALITY_BATCH = 32
+_NOT_IN_VIEW_RGB = (140, 140, 140)
 
 
 class InferError(ValueError):
@@ -200,12 +206,17 @@ def run_inference(model: Estimator, inputs: Sequence[Path], out: Path, tracking:
                   background: Optional[Path] = None, units: str = "auto", near: Optional[float] = None,
                   far: Optional[float] = None, min_pixels: int = 300, overlay: bool = True, video: bool = False,
                   fps: float = 30.0, max_jump: float = 0.5, reinit_every: int = 0, progress: bool = True,
-                  floor: bool = True) -> Dict[str, Any]:
+                  floor: bool = True, quality: bool = True) -> Dict[str, Any]:
     """Estimate poses for every frame of `inputs`; write JSON, CSV, overlays (and an MP4).
 
     Without a `background` frame the person is cut from the scene by `extract_foreground`:
     with `floor`, the floor plane is removed first (RANSAC), then depth range, depth
-    discontinuities and the connected component that looks like a person.
+    discontinuities and the connected component that looks like a person. Every frame
+    with a person gets `in_view` (per joint: whether the observed pixels support it,
+    `confidence.joints_in_view`) and, with `quality`, `quality` (the depth agreement of
+    the fitted body with the person's pixels in [0, 1], `confidence.BodyAgreement`;
+    computed for `_QUALITY_BATCH` frames at a time, which is why overlays are written in
+    such blocks).
 
     Returns:
         summary dict: frames, frames with a person, notes, timing, output paths.
@@ -258,6 +269,46 @@ def run_inference(model: Estimator, inputs: Sequence[Path], out: Path, tracking:
     n_tracked = 0
     t_model = 0.0
     n_model = 0
+    agreement = BodyAgreement(cam) if quality else None
+    t_quality = 0.0
+    # frames waiting for their quality figure and overlay: (record, person depth, frame, joints, q)
+    pending: List[Tuple[Dict[str, Any], np.ndarray, np.ndarray, Optional[np.ndarray], Optional[Tensor]]] = []
+
+    def emit() -> None:
+        nonlocal t_quality
+        todo = [k for k, e in enumerate(pending) if e[4] is not None]
+        if agreement is not None and todo:
+            t0 = time.perf_counter()
+            vals = agreement(torch.cat([pending[k][4] for k in todo]), np.stack([pending[k][1] for k in todo]),
+                             np.stack([pending[k][2] for k in todo]))
+            t_quality += time.perf_counter() - t0
+            for k, v in zip(todo, vals):
+                pending[k][0]["quality"] = round(v, 4)
+        for rec, person, scene, J, _ in pending:
+            if overlay or writer is not None:
+                write_overlay(rec, person, scene, J)
+        pending.clear()
+
+    def write_overlay(rec: Dict[str, Any], person: np.ndarray, scene: np.ndarray, J: Optional[np.ndarray]) -> None:
+        img = colour_depth(person, person < 0.5 * BACKGROUND, scene=scene)
+        i, name = rec["index"], rec["file"]
+        if J is not None:
+            uv = project_joints(J, float(cam["fx"]), float(cam["fy"]), float(cam["cx"]), float(cam["cy"]))
+            # bones to joints the frame does not show are drawn grey: the model's guess
+            cols = [c if v else _NOT_IN_VIEW_RGB for c, v in zip(side_colours(model.joint_names), rec["in_view"])]
+            draw_skeleton(img, uv, model.parents, cols, joint_colour=JOINT_RGB)
+            qtxt = f" q={rec['quality']:.2f}" if "quality" in rec else ""
+            write_caption(img, f"{i:06d} {name}{qtxt}", scale=0.5)
+        else:
+            write_caption(img, f"{i:06d} {name}: no person", scale=0.5)
+        img = to_bgr(img)
+        if overlay:
+            ok, buf = cv2.imencode(".png", img)
+            if ok:
+                atomic_write(ov_dir / f"{i:06d}.png", lambda tmp, b=buf: Path(tmp).write_bytes(b.tobytes()))
+        if writer is not None:
+            writer.write(img)
+
     for i, (p, t, d) in enumerate(tqdm(frames, desc="infer", unit="frame", disable=not progress)):
         fg = extract_foreground(d, near, far, background=bg, min_pixels=min_pixels, fx=float(cam["fx"]),
                                 floor=floor, fy=float(cam["fy"]), cx=float(cam["cx"]), cy=float(cam["cy"]))
@@ -268,6 +319,7 @@ def run_inference(model: Estimator, inputs: Sequence[Path], out: Path, tracking:
         rec: Dict[str, Any] = {"index": i, "file": p.name, "frame_in_file": t, "person": found,
                                "n_pixels": fg.n_pixels}
         J = None
+        q_found: Optional[Tensor] = None
         if found:
             t0 = time.perf_counter()
             if tracking and reinit_every > 0 and n_tracked >= reinit_every:
@@ -283,24 +335,15 @@ def run_inference(model: Estimator, inputs: Sequence[Path], out: Path, tracking:
             J = Jt[0].numpy().astype(np.float64)
             rec["q"] = [round(float(v), 6) for v in q[0].tolist()]
             rec["joints"] = [[round(float(c), 5) for c in row] for row in J.tolist()]
+            rec["in_view"] = [bool(v) for v in joints_in_view(J, fg.depth, cam, model.parents or None)]
+            q_found = q
         else:
             q_prev = None
         records.append(rec)
-        if overlay or writer is not None:
-            img = colour_depth(fg.depth, fg.mask, scene=d)
-            if J is not None:
-                uv = project_joints(J, float(cam["fx"]), float(cam["fy"]), float(cam["cx"]), float(cam["cy"]))
-                draw_skeleton(img, uv, model.parents, side_colours(model.joint_names), joint_colour=JOINT_RGB)
-                write_caption(img, f"{i:06d} {p.name}", scale=0.5)
-            else:
-                write_caption(img, f"{i:06d} {p.name}: no person", scale=0.5)
-            img = to_bgr(img)
-            if overlay:
-                ok, buf = cv2.imencode(".png", img)
-                if ok:
-                    atomic_write(ov_dir / f"{i:06d}.png", lambda tmp, b=buf: Path(tmp).write_bytes(b.tobytes()))
-            if writer is not None:
-                writer.write(img)
+        pending.append((rec, fg.depth, d, J, q_found))
+        if len(pending) >= _QUALITY_BATCH:
+            emit()
+    emit()
     if writer is not None:
         writer.release()
         os.replace(tmp_vid, vid_path)
@@ -316,7 +359,9 @@ def run_inference(model: Estimator, inputs: Sequence[Path], out: Path, tracking:
         w.writerow([r["index"], r["file"], r["frame_in_file"], int(r["person"])] + vals)
     atomic_write(out / "joints.csv", lambda tmp: Path(tmp).write_text(buf.getvalue()))
     summary = {"frames": len(records), "with_person": sum(r["person"] for r in records),
-               "ms_per_estimate": 1e3 * t_model / max(n_model, 1), "tracking": tracking, "notes": notes,
+               "ms_per_estimate": 1e3 * t_model / max(n_model, 1),
+               "ms_per_quality": 1e3 * t_quality / max(n_model, 1) if quality else None,
+               "tracking": tracking, "notes": notes,
                "json": str(out / "joints.json"), "csv": str(out / "joints.csv"),
                "overlays": str(ov_dir) if overlay else None,
                "video": str(vid_path) if (video and vid_path.exists()) else None}

@@ -224,3 +224,71 @@ def test_empty_nan_inf_zero_and_centimetre_frames_say_person_false(setup, tmp_pa
         assert json.loads((tmp_path / "cm" / "joints.json").read_text())["frames"][0]["person"] is False
     else:
         assert code == 2 and "error:" in err
+
+
+def test_every_kind_of_empty_or_wrong_unit_frame_is_flagged_or_rejected(setup, tmp_path, capsys):
+    # issue 19: empty, all-background, NaN, inf, zero and centimetre frames, 100 % flagged
+    # (person: false, no joints) or refused with one error line; never a confident default pose
+    _, ts, _, d = setup
+    H, W = d[0].shape
+    body = d[0] < 50
+    rng = np.random.default_rng(0)
+    few = np.zeros((H, W), np.float32)
+    few[rng.integers(0, H, 6), rng.integers(0, W, 6)] = 2.5  # six stray readings
+    half = np.full((H, W), np.nan, np.float32)
+    half[:, W // 2:] = np.inf
+    empty = {
+        "zero.npy": np.zeros((H, W), np.float32), "zero.png": np.zeros((H, W), np.uint16),
+        "background.npy": np.full((H, W), 100.0, np.float32), "nan.npy": np.full((H, W), np.nan, np.float32),
+        "inf.npy": np.full((H, W), np.inf, np.float32), "ninf.npy": np.full((H, W), -np.inf, np.float32),
+        "nan_inf.npy": half, "stray.npy": few, "negative.npy": np.full((H, W), -2.5, np.float32),
+    }
+    wrong_unit = [("cm.png", np.where(body, np.round(d[0] * 100), 0).astype(np.uint16), "auto"),
+                  ("cm_int.npy", np.where(body, np.round(d[0] * 100), 0).astype(np.int32), "auto"),
+                  ("cm_float.npy", np.where(body, d[0] * 100, 0).astype(np.float32), "auto"),
+                  ("cm_float_m.npy", np.where(body, d[0] * 100, 0).astype(np.float32), "m"),
+                  ("mm_float_m.npy", np.where(body, d[0] * 1000, 0).astype(np.float32), "m")]
+
+    def save(path, a):
+        if path.suffix == ".png":
+            cv2.imwrite(str(path), a)
+        else:
+            np.save(path, a)
+
+    folder = tmp_path / "empty"
+    folder.mkdir()
+    for name, a in empty.items():
+        save(folder / name, a)
+    code, _, err = run([f"model={ts}", f"input={folder}", f"out={tmp_path / 'o_empty'}", "overlay=false"], capsys)
+    assert code == 0, err
+    frames = json.loads((tmp_path / "o_empty" / "joints.json").read_text())["frames"]
+    assert len(frames) == len(empty)
+    assert all(f["person"] is False and "joints" not in f and "quality" not in f for f in frames), frames
+    for name, a, units in wrong_unit:
+        save(tmp_path / name, a)
+        out = tmp_path / f"o_{name}"
+        code, _, err = run([f"model={ts}", f"input={tmp_path / name}", f"out={out}", f"units={units}",
+                            "overlay=false"], capsys)
+        if code == 0:
+            f = json.loads((out / "joints.json").read_text())["frames"][0]
+            assert f["person"] is False and "joints" not in f, (name, units)
+        else:
+            assert code == 2 and err.startswith("error:") and len(err.strip().splitlines()) == 1, (name, err)
+
+
+def test_frames_with_a_person_say_in_view_and_quality(setup, tmp_path, capsys):
+    _, ts, inp, _ = setup
+    out = tmp_path / "out"
+    code, stdout, err = run([f"model={ts}", f"input={inp}", f"out={out}", "overlay=false"], capsys)
+    assert code == 0, err
+    frames = json.loads((out / "joints.json").read_text())["frames"]
+    for f in frames:
+        if f["person"]:
+            assert len(f["in_view"]) == 24 and all(isinstance(v, bool) for v in f["in_view"])
+            assert 0.0 <= f["quality"] <= 1.0
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    assert summary["ms_per_quality"] is not None
+    code, _, err = run([f"model={ts}", f"input={inp}", f"out={tmp_path / 'nq'}", "overlay=false", "quality=false"],
+                       capsys)
+    assert code == 0 and all("quality" not in f for f in json.loads((tmp_path / "nq" / "joints.json").read_text())
+                             ["frames"])
