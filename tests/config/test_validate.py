@@ -183,3 +183,14 @@ def test_configs_of_runs_made_before_the_folders_name_todays_classes():
     for target in LEGACY_TARGETS.values():  # every new path resolves
         module, _, name = target.rpartition(".")
         assert hasattr(__import__(module, fromlist=[name]), name), target
+
+
+@pytest.mark.skipif(default_data_dir() is None,
+                    reason="shared mocap data not found: set CASCADE_MOCAP_DIR or provide <repo>/../shared/data")
+def test_the_real_camera_experiment_is_mocap2v_with_noise_and_truncated_views(tmp_path):
+    cfg, base = _compose_exp(tmp_path, "realcam"), _compose_exp(tmp_path, "mocap2v")
+    assert validate_train_config(cfg) is None
+    assert cfg.data.noise["_target_"].endswith("KinectNoise") and cfg.data.truncate == 0.5
+    # mocap2v keeps exact depth and whole views; everything else is the same
+    assert base.data.noise is None and base.data.truncate is None
+    assert cfg.learner == base.learner and cfg.model == base.model and cfg.camera == base.camera
