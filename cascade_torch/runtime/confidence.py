@@ -15,7 +15,9 @@ with what the camera saw:
   back) does not count against it: the body may be hidden there. Body pixels outside
   the image are not compared (a person cut by the image border is not penalised for
   the legs below it). Every pixel counts once, so the figure weighs body parts by
-  their area: a misplaced hand moves it less than a misplaced torso.
+  their area: a misplaced hand moves it less than a misplaced torso. Frames wider than
+  `quality.max_width` (320) pixels are compared on a k x k reduced grid (the observed
+  depth by block minimum).
 - `in_view` (`joints_in_view`): per joint, whether the observation supports it:
   the joint projects inside the image, lies in front of the camera, and some person
   pixel within `radius` (5 cm at the joint's depth) has a depth between `front`
