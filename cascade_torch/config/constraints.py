@@ -388,6 +388,7 @@ DATA: Dict[str, Constraint] = {
     "verify": (Options(("none", "quick", "full")),),
     "scene": (Options(("room",)), None),
     "calibration": (Boolean(),),
+    "truncate": (Real(0.0, 1.0, unit=" (the probability that a frame is cut by an image border)"), None),
 }
 """`data` (conf/data/*.yaml), read by `data.build` and checked by `train` / `evaluate`."""
 
