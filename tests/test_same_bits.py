@@ -18,6 +18,7 @@ from cascade_torch.evaluation.scoring import evaluate_model
 from cascade_torch.learners.forest import ForestLearner
 from cascade_torch.model.cascade import CascadeConfig
 from cascade_torch.learners.linear import LinearLearner
+from cascade_torch.learners.soft import SoftTreeLearner
 from cascade_torch.training.datamodule import DepthDataModule
 from cascade_torch.training.loading import load_model
 from cascade_torch.training.module import CascadeModule
@@ -30,7 +31,7 @@ DATA = {"name": "procedural", "source": {"kind": "procedural", "n_clips": 6, "fr
         "max_frames": 90, "min_joint_motion": 0.02, "views_per_pose": 1, "batch_size": 64,
         "split": {"train": 0.6, "val": 0.2, "test": 0.2}, "path": None, "protocol": "random_frame"}
 
-LEARNERS = ("linear", "random_forest", "extra_trees_oob")
+LEARNERS = ("linear", "random_forest", "extra_trees_oob", "soft_trees")
 OBJECTIVES = ("pose_gradient", "euler", "joint_position")
 
 
@@ -52,6 +53,8 @@ class _ScrambledLayout:
         self.learner = learner
         if hasattr(learner, "fit_oob"):
             self.fit_oob = self._fit_oob
+        if hasattr(learner, "fit_stage"):
+            self.fit_stage = self._fit_stage
 
     @staticmethod
     def _scramble(reg: nn.Module) -> nn.Module:
@@ -61,6 +64,9 @@ class _ScrambledLayout:
 
     def fit(self, X: Tensor, Y: Tensor, seed: int = 0) -> nn.Module:
         return self._scramble(self.learner.fit(X, Y, seed=seed))
+
+    def _fit_stage(self, X: Tensor, Y: Tensor, seed: int, context) -> nn.Module:
+        return self._scramble(self.learner.fit_stage(X, Y, seed=seed, context=context))
 
     def _fit_oob(self, X: Tensor, Y: Tensor, seed: int = 0):
         reg, oob = self.learner.fit_oob(X, Y, seed=seed)
@@ -72,6 +78,9 @@ def _learner(kind: str):
         return LinearLearner(), "in_sample"
     if kind == "random_forest":
         return ForestLearner(kind="random", n_trees=4, max_depth=6, n_jobs=1), "in_sample"
+    if kind == "soft_trees":
+        return SoftTreeLearner(n_trees=3, depth=4, steps=12, hard_steps=4, relinearize_every=6, batch_size=32,
+                               n_jobs=1), "in_sample"
     return ForestLearner(kind="extra", n_trees=4, max_depth=6, bootstrap=True, n_jobs=1), "oob"
 
 

@@ -26,7 +26,8 @@ from ..model.objectives import FEATURE_FRAMES, GN_PRIORS, OBJECTIVES, PRECONDITI
 
 __all__ = [
     "ConfigError", "Int", "Real", "Options", "Boolean", "Pair", "Triple", "Text", "Mapping_", "Constraint",
-    "describe", "accepts", "check_value", "check", "CASCADE", "FOREST", "FLAT_FOREST", "DATA", "TRAIN", "EVALUATE",
+    "describe", "accepts", "check_value", "check", "CASCADE", "FOREST", "SOFT_TREES", "FLAT_FOREST", "DATA",
+    "TRAIN", "EVALUATE",
     "BODY_PARTS", "KINDS", "LEAF_DTYPE_NAMES", "PROTOCOLS", "SPLITS", "INIT_POSES", "TARGET_WEIGHTS",
     "STATE_UPDATES", "LINE_SEARCH_LOSSES", "cascade_rules", "forest_rules",
 ]
@@ -337,6 +338,30 @@ FOREST: Dict[str, Constraint] = {
     "block_depth": (Int(1, 10), None),
 }
 """`learner` (conf/learner/forest*.yaml) / `ForestLearner` / `fit_forest`."""
+
+SOFT_TREES: Dict[str, Constraint] = {
+    "n_trees": (Int(1),),
+    "depth": (Int(1, 12),),
+    "warm_start": (Boolean(),),
+    "warm_kind": (Options(KINDS),),
+    "max_features": FOREST["max_features"],
+    "min_samples_leaf": FOREST["min_samples_leaf"],
+    "n_jobs": FOREST["n_jobs"],
+    "fk_loss": (Options(("gauss_newton", "exact")),),
+    "relinearize_every": (Int(1),),
+    "damping": (NON_NEGATIVE,),
+    "steps": (Int(1),),
+    "hard_steps": (Int(0),),
+    "batch_size": (Int(1),),
+    "lr": (POSITIVE,),
+    "lr_threshold": (NON_NEGATIVE,),
+    "tau_start": (POSITIVE,),
+    "tau_end": (POSITIVE,),
+    "leaf_dtype": FOREST["leaf_dtype"],
+    "block_depth": FOREST["block_depth"],
+    "seed": (SEED_32,),
+}
+"""`learner` (conf/learner/soft.yaml) / `learners.soft.SoftTreeLearner`."""
 
 FLAT_FOREST: Dict[str, Constraint] = {
     "strategy": (Options(("auto", "matmul", "walk")),),

@@ -19,8 +19,8 @@ from typing import Any, Callable, Dict, Mapping, Optional, Sequence
 from omegaconf import DictConfig, OmegaConf
 
 from ..skeleton.definition import skeleton_signature
-from .constraints import (CASCADE, DATA, EVALUATE, FOREST, PROTOCOLS, TRAIN, ConfigError, cascade_rules,
-                          check, forest_rules, lookup, oob_rule)
+from .constraints import (CASCADE, DATA, EVALUATE, FOREST, PROTOCOLS, SOFT_TREES, TRAIN, ConfigError,
+                          cascade_rules, check, forest_rules, lookup, oob_rule)
 from .constraints import _ABSENT as _MISSING
 from .constraints import _is_real as _is_num
 
@@ -76,9 +76,14 @@ def check_seed(cfg: Any, key: str = "seed") -> None:
 
 
 def check_learner(cfg: Any, prefix: str = "learner") -> None:
-    """Forest settings (`constraints.FOREST`): counts and fractions in range."""
+    """Learner settings (`constraints.FOREST`; soft trees: `SOFT_TREES`): counts and fractions in range."""
     node = _get(cfg, prefix, None)
-    if not isinstance(node, dict) or not str(node.get("_target_", "")).endswith("ForestLearner"):
+    if not isinstance(node, dict):
+        return
+    target = str(node.get("_target_", ""))
+    if target.endswith("SoftTreeLearner"):
+        check(SOFT_TREES, node, prefix)
+    if not target.endswith("ForestLearner"):
         return
     check(FOREST, node, prefix)
     forest_rules(node, prefix)

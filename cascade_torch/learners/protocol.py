@@ -4,6 +4,12 @@ A **learner** fits one cascade stage: ``fit(X (N, F) float32, Y (N, D) float32, 
 returns a fitted **stage regressor**. A learner that can also predict every training
 row with only the members that did not see it (a bootstrap forest) implements
 ``fit_oob`` too (``OOBLearner``); the cascade's ``state_update="oob"`` needs one.
+A learner that minimises the stage's joint loss itself, through forward kinematics,
+instead of a squared error on ``Y`` (the soft trees of ``soft.py``) implements
+``fit_stage(X, Y, seed, context)`` (``StageLearner``): the cascade then hands it a
+``StageContext`` (the rows' current poses, the stage's DOF, bodies, the joints the
+stage aims at and the skeleton's kinematics). Learners without it (hard forests,
+ridge) are called exactly as before.
 
 A **stage regressor** is an ``nn.Module`` that scripts with ``torch.jit.script`` and
 whose ``forward(x (B, F) float32) -> (B, D) float32`` is the stage's direction. It
@@ -24,7 +30,7 @@ cascade and the runtime stay as they are.
 """
 
 from dataclasses import dataclass
-from typing import Any, Dict, Protocol, Tuple, Type, TypeVar, Union, runtime_checkable
+from typing import Any, Callable, Dict, Optional, Protocol, Tuple, Type, TypeVar, Union, runtime_checkable
 
 import numpy as np
 from torch import Tensor
@@ -32,7 +38,8 @@ from torch import Tensor
 from ..ops.trees import TreeArrays
 
 __all__ = ["ForestTables", "LinearTables", "RuntimeTables", "StageRegressor", "Learner", "OOBLearner",
-           "supports_oob", "register_stage_regressor", "stage_regressor_class", "stage_regressor_kinds"]
+           "supports_oob", "Kinematics", "StageContext", "StageLearner", "supports_stage_context",
+           "register_stage_regressor", "stage_regressor_class", "stage_regressor_kinds"]
 
 ArrayLike = Union[np.ndarray, Tensor]
 
@@ -117,6 +124,62 @@ class OOBLearner(Learner, Protocol):
 def supports_oob(learner: Any) -> bool:
     """Whether ``learner`` implements ``fit_oob`` (``OOBLearner``)."""
     return callable(getattr(learner, "fit_oob", None))
+
+
+@runtime_checkable
+class Kinematics(Protocol):
+    """Forward kinematics as a stage context hands it out (``skeleton.definition.Skeleton`` is one)."""
+
+    def joints(self, q: Tensor, bones: Tensor) -> Tensor:
+        """(B, 38) poses, (B, n_bones) bodies -> (B, J, 3) joint positions, metres (differentiable in q)."""
+        ...
+
+    def joints_and_jacobian(self, q: Tensor, bones: Tensor, out: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+        """(B, J, 3) joints and the (B, 3 J, 38) Jacobian dJ/dq from one pass."""
+        ...
+
+
+@dataclass(frozen=True)
+class StageContext:
+    """What one cascade stage fits against, for a learner that minimises its joint loss itself.
+
+    The stage's loss of a direction ``T(x)`` is ``sum_i ||J(q_i + dq_i) - J*_i||^2`` with
+    ``dq_i[dofs] = output_scale * T(x_i)`` (the other DOF unchanged): the learner's outputs
+    keep the units of ``Y`` (the cascade scales them back with ``scale_outputs_`` as for any
+    learner), ``output_scale`` turns them into DOF steps.
+
+    Attributes:
+        q: (N, 38) float32 current poses of the rows of ``X``.
+        dofs: (D,) long DOF indices the stage moves (the columns of ``Y``).
+        bones: (N, n_bones) float32 bodies of those rows.
+        target_joints: (N, J, 3) float32 joints the stage aims at (the objective's own
+            ground truth of the stage, see ``Objective.stage_joints``).
+        output_scale: (D,) float32 DOF step per unit of each output column.
+        kinematics: forward kinematics of the skeleton (``Kinematics``).
+        progress: optional ``progress(step, done, total)`` hook of the trainer's progress bar.
+    """
+
+    q: Tensor
+    dofs: Tensor
+    bones: Tensor
+    target_joints: Tensor
+    output_scale: Tensor
+    kinematics: Kinematics
+    progress: Optional[Callable[[str, int, int], None]] = None
+
+
+@runtime_checkable
+class StageLearner(Learner, Protocol):
+    """A learner fitted on the stage's joint loss through forward kinematics (see ``StageContext``)."""
+
+    def fit_stage(self, X: ArrayLike, Y: ArrayLike, seed: int, context: StageContext) -> StageRegressor:
+        """Fit on (N, F) features against ``context`` (``Y`` (N, D): the objective's target, e.g. for a warm start)."""
+        ...
+
+
+def supports_stage_context(learner: Any) -> bool:
+    """Whether ``learner`` implements ``fit_stage`` (``StageLearner``)."""
+    return callable(getattr(learner, "fit_stage", None))
 
 
 # --------------------------------------------------------------------------- checkpoint kinds

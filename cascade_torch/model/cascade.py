@@ -54,7 +54,8 @@ from ..data.dataset import DepthDataset
 from ..evaluation.metrics import exact_mean, group_errors_cm
 from ..io.checkpoint import CheckpointError
 from ..io.integrity import tensors_sha256
-from ..learners.protocol import Learner, stage_regressor_class, stage_regressor_kinds, supports_oob
+from ..learners.protocol import (Learner, StageContext, stage_regressor_class, stage_regressor_kinds, supports_oob,
+                                 supports_stage_context)
 from ..ops.foreground import foreground_points as grid_foreground_points
 from ..ops.foreground import grid_rays, mean_shift, person_found
 from ..ops.probes import features_from_image, probe_matrix
@@ -880,6 +881,18 @@ class CascadeFitter:
         scale = self.objective.jacobi_scale(tr.state[rows], tr.frames.bones[rows], dims)
         return scale.sqrt().clamp_min(1e-6).float()
 
+    def _stage_context(self, tr: _Track, dims: Tensor, rows: Optional[Tensor], weight: Optional[Tensor]
+                       ) -> StageContext:
+        """What a `StageLearner` fits against: the learner's rows (all, or the subsample `rows`)."""
+        q, star, bones = tr.state, tr.star, tr.frames.bones
+        gt = tr.gt
+        if rows is not None:
+            q, star, bones, gt = q[rows], star[rows], bones[rows], gt[rows]
+        aim = self.objective.stage_joints(q, star, bones, dims, gt)
+        scale = torch.ones(dims.numel()) if weight is None else 1.0 / weight
+        return StageContext(q=q.contiguous(), dofs=dims, bones=bones.contiguous(), target_joints=aim.contiguous(),
+                            output_scale=scale.float(), kinematics=self.skeleton)
+
     # -------------------------------------------------------------------- fit
     def fit_stage(self) -> Dict[str, Any]:
         """Fit the next stage and move the states; returns its logs.
@@ -923,6 +936,8 @@ class CascadeFitter:
                                  f"forest); {type(self.learner).__name__} has none: set state_update='in_sample' "
                                  f"(model.cascade.state_update=in_sample)")
             reg, oob = self.learner.fit_oob(Xf, Yf, seed=seed)
+        elif supports_stage_context(self.learner) and obj.state_is_q:
+            reg = self.learner.fit_stage(Xf, Yf, seed=seed, context=self._stage_context(tr, dims, rows, weight))
         else:
             reg = _fit_learner(self.learner, Xf, Yf, seed)
         del Xf, Yf
@@ -967,6 +982,10 @@ class CascadeFitter:
                                 "loss_after": self._loss(tr), "line_search_evals": n_eval,
                                 "n_features": len(spec), "n_outputs": int(dims.numel()),
                                 "train": self._errors(tr)}
+        # a learner that reports on its own fit (soft trees: loss, hardening gap) adds scalars
+        for k, v in (getattr(self.learner, "last_fit", None) or {}).items():
+            if isinstance(v, (int, float)) and not isinstance(v, bool):
+                logs[f"learner_{k}"] = float(v)
         if self._val is not None:
             t = time.perf_counter()
             v = self._val

@@ -339,6 +339,14 @@ class Objective:
         """Regression target (B, D) for the stage's `dims`."""
         raise NotImplementedError
 
+    def stage_joints(self, state: Tensor, state_star: Tensor, bones: Tensor, dims: Tensor,
+                     gt_joints: Optional[Tensor] = None) -> Tensor:
+        """Joints (B, J, 3) a stage of `dims` aims at (q states): those of Algorithm 1's
+        `q^{s,*}`, the current pose with the stage's DOF set to their true values."""
+        local = state.clone()
+        local[:, dims] = state_star[:, dims].to(state.dtype)
+        return self.skeleton.joints(local, bones)
+
     def apply(self, state: Tensor, dims: Tensor, step: Tensor) -> Tensor:
         """New state with `step` (B, D) added on `dims` (the caller scales by beta)."""
         flat = state.reshape(state.shape[0], -1).clone()
@@ -431,14 +439,17 @@ class PoseGradient(Objective):
             out[s: s + chunk] = torch.linalg.solve(H + torch.diag_embed(lam), rhs).squeeze(-1).to(state.dtype)
         return out
 
+    def stage_joints(self, state: Tensor, state_star: Tensor, bones: Tensor, dims: Tensor,
+                     gt_joints: Optional[Tensor] = None) -> Tensor:
+        """What the target's residual is taken against: `q^{s,*}`'s joints for
+        `target="stage"`, the true joints for "full"."""
+        if self.target_mode == "stage":
+            return super().stage_joints(state, state_star, bones, dims, gt_joints)
+        return self.skeleton.joints(state_star, bones) if gt_joints is None else gt_joints
+
     def target(self, state: Tensor, state_star: Tensor, bones: Tensor, dims: Tensor,
                gt_joints: Optional[Tensor] = None) -> Tensor:
-        if self.target_mode == "stage":
-            local = state.clone()
-            local[:, dims] = state_star[:, dims].to(state.dtype)
-            gt = self.skeleton.joints(local, bones)
-        else:
-            gt = self.skeleton.joints(state_star, bones) if gt_joints is None else gt_joints
+        gt = self.stage_joints(state, state_star, bones, dims, gt_joints)
         if self.precondition == "gauss_newton":
             # several steps follow the arc of a large rotation instead of its tangent
             total = torch.zeros(state.shape[0], dims.numel(), dtype=state.dtype)

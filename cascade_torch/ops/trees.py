@@ -31,6 +31,7 @@ right). Thresholds are float32 rounded down from scikit-learn's float64 by
 ``floor_to_float32``, which makes the float32 comparison exact.
 """
 
+import math
 from dataclasses import dataclass
 from typing import Dict, List, Optional
 
@@ -53,6 +54,8 @@ __all__ = [
     "block_leaf_ids_walk",
     "block_leaf_ids",
     "node_walk_leaf_nodes",
+    "soft_path_matrix",
+    "soft_leaf_weights",
 ]
 
 # Largest block depth chosen automatically: a block of k levels costs a
@@ -592,3 +595,63 @@ def node_walk_leaf_nodes(
         node = torch.where(go_left, left.index_select(0, node.view(-1)).view(b, t),
                            right.index_select(0, node.view(-1)).view(b, t)) + offset
     return node - offset
+
+
+# --------------------------------------------------------------------------- soft routing
+
+# |(x - t) / w| beyond which a soft split counts as decided: keeps 0 * inf out of the path
+# matmul where a node always goes left (t = +inf); sigmoid(-60) ~ 1e-26.
+SOFT_LOGIT_CLIP = 60.0
+
+
+def soft_path_matrix(depth: int) -> Tensor:
+    """(2**d, d) long: for every leaf of a complete tree of depth d, the decision taken at
+    each of its ancestors, as an index into ``[left of node 0..I-1, right of node 0..I-1]``
+    (I = 2**d - 1; heap order: children of ``h`` are ``2h + 1``, ``2h + 2``; leaf ``k`` is
+    node ``I + k``)."""
+    I, L = 2 ** depth - 1, 2 ** depth
+    m = torch.zeros(L, depth, dtype=torch.long)
+    for k in range(L):
+        h, level = I + k, depth - 1
+        while h > 0:
+            parent = (h - 1) // 2
+            m[k, level] = parent if h == 2 * parent + 1 else I + parent
+            h, level = parent, level - 1
+    return m
+
+
+def soft_leaf_weights(x: Tensor, feature: Tensor, threshold: Tensor, width: Optional[Tensor],
+                      paths: Tensor) -> Tensor:
+    """Leaf weights of complete soft trees of depth d (heap order, see ``soft_path_matrix``).
+
+    Node ``h`` sends a sample right with probability ``sigmoid(z)``, ``z = (x[f_h] - t_h) /
+    w_h``; a leaf's weight is the product of the probabilities along its path, summed in
+    log space (``-log sigmoid(z) = softplus(-z)``, ``-log(1 - sigmoid(z)) = softplus(-z) +
+    z``) with one gather of the d decisions per leaf, so every row sums to 1 per tree. With
+    ``width`` None the routing is hard, scikit-learn's rule (``x <= t`` goes left, NaN
+    right): a one-hot weight at the leaf a hard traversal reaches.
+
+    Args:
+        x: (B, F) float32 features.
+        feature: (T, I) long feature of each node, I = 2**d - 1.
+        threshold: (T, I) float32 (+inf: the node always sends left).
+        width: (T, I) float32 > 0 routing widths, or None for hard routing.
+        paths: (2**d, d) ``soft_path_matrix(d)``.
+
+    Returns:
+        (B, T, 2**d) float32 leaf weights (leaf k is node I + k).
+    """
+    B = x.shape[0]
+    T, I = feature.shape
+    L, depth = paths.shape
+    xs = x.index_select(1, feature.reshape(-1)).view(B, T, I)
+    if width is None:
+        leaf = torch.zeros(B, T, 1, dtype=torch.long, device=x.device)
+        go = ~(xs <= threshold)
+        for _ in range(depth):
+            leaf = 2 * leaf + 1 + go.gather(2, leaf).long()
+        return torch.zeros(B, T, L, dtype=x.dtype, device=x.device).scatter_(2, leaf - I, 1.0)
+    z = ((xs - threshold) / width).clamp(-SOFT_LOGIT_CLIP, SOFT_LOGIT_CLIP)
+    right = torch.nn.functional.softplus(-z)
+    nlog = torch.cat((right + z, right), 2).view(B * T, 2 * I)
+    return torch.exp(-nlog.index_select(1, paths.reshape(-1)).view(B * T, L, depth).sum(2)).view(B, T, L)

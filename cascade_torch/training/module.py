@@ -8,6 +8,7 @@ is `datamodule.DepthDataModule`; loading a finished model is `loading.load_model
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple
@@ -17,7 +18,8 @@ from torch import Tensor
 
 from ..evaluation.scoring import evaluate_model, overlay_grid, thresholds_from
 from ..io.atomic import PathLike
-from ..learners.protocol import Learner, OOBLearner, StageRegressor, supports_oob
+from ..learners.protocol import (Learner, OOBLearner, StageContext, StageLearner, StageRegressor, supports_oob,
+                                 supports_stage_context)
 
 log = logging.getLogger(__name__)
 
@@ -164,18 +166,27 @@ class _ReportingLearner:
     """The learner, reporting to the progress bar when a stage's forest fit starts and ends.
 
     It forwards `fit(X, Y, seed)`; wrapping an `OOBLearner` gives a `_ReportingOOBLearner`,
-    which forwards `fit_oob` too, so the wrapper implements exactly the protocols of the
-    learner it wraps. Results are the wrapped learner's own.
+    which forwards `fit_oob` too, and a `StageLearner` a `_ReportingStageLearner`, which
+    forwards `fit_stage` with the progress bar as the context's `progress` hook, so the
+    wrapper implements exactly the protocols of the learner it wraps. Results are the
+    wrapped learner's own.
     """
 
     def __new__(cls, learner: Learner, report: Callable[[str, int, int], None]) -> "_ReportingLearner":
         if cls is _ReportingLearner and supports_oob(learner):
             cls = _ReportingOOBLearner
+        elif cls is _ReportingLearner and supports_stage_context(learner):
+            cls = _ReportingStageLearner
         return super().__new__(cls)
 
     def __init__(self, learner: Learner, report: Callable[[str, int, int], None]) -> None:
         self.learner = learner
         self.report = report
+
+    @property
+    def last_fit(self) -> Optional[Dict[str, Any]]:
+        """The wrapped learner's report on its last fit, where it keeps one."""
+        return getattr(self.learner, "last_fit", None)
 
     def _reported(self, fit: Callable[[], Any], X: Tensor, Y: Tensor) -> Any:
         self.report(f"fit {type(self.learner).__name__} on {X.shape[0]}x{X.shape[1]} -> {Y.shape[1]}", 1, 3)
@@ -194,6 +205,16 @@ class _ReportingOOBLearner(_ReportingLearner):
 
     def fit_oob(self, X: Tensor, Y: Tensor, seed: int = 0) -> Tuple[StageRegressor, Tensor]:
         return self._reported(lambda: self.learner.fit_oob(X, Y, seed=seed), X, Y)
+
+
+class _ReportingStageLearner(_ReportingLearner):
+    """`_ReportingLearner` of a `StageLearner`."""
+
+    learner: StageLearner
+
+    def fit_stage(self, X: Tensor, Y: Tensor, seed: int, context: StageContext) -> StageRegressor:
+        ctx = dataclasses.replace(context, progress=self.report)
+        return self._reported(lambda: self.learner.fit_stage(X, Y, seed=seed, context=ctx), X, Y)
 
 
 def normalise_stage_logs(logs: Mapping[str, Any]) -> Dict[str, Any]:

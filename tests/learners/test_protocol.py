@@ -8,7 +8,8 @@ from torch import Tensor, nn
 
 from cascade_torch.camera.pinhole import Camera
 from cascade_torch.learners import (FlatForest, ForestLearner, ForestTables, Learner, LinearLearner, LinearTables,
-                                    OOBLearner, StageRegressor, register_stage_regressor, supports_oob)
+                                    OOBLearner, SoftTreeLearner, StageLearner, StageRegressor,
+                                    register_stage_regressor, supports_oob, supports_stage_context)
 from cascade_torch.model.cascade import CascadeConfig, CascadedPoseRegressor, CascadeFitter, FrameSet
 from cascade_torch.ops.trees import TreeArrays
 from cascade_torch.render.raster import render
@@ -69,6 +70,9 @@ def test_protocols_describe_the_learners():
     assert isinstance(ForestLearner(), OOBLearner) and supports_oob(ForestLearner())
     assert isinstance(LinearLearner(), Learner) and not supports_oob(LinearLearner())
     assert isinstance(StumpLearner(), Learner) and not isinstance(StumpLearner(), OOBLearner)
+    # only the soft trees take the stage context; the forests and ridge are called as before
+    assert isinstance(SoftTreeLearner(), StageLearner) and supports_stage_context(SoftTreeLearner())
+    assert not any(supports_stage_context(lr) for lr in (ForestLearner(), LinearLearner(), StumpLearner()))
     x, y = torch.randn(50, 4), torch.randn(50, 2)
     for reg in (ForestLearner(n_trees=2, max_depth=3).fit(x, y, seed=0), LinearLearner().fit(x, y, seed=0)):
         assert isinstance(reg, StageRegressor)

@@ -162,3 +162,46 @@ def test_flatforest_and_runtime_share_one_layout(forest):
     t = build_tree_tables(forest_arrays(ff).trees, 3)
     for name in ("blk_feature", "blk_threshold", "blk_exit", "root_row", "score", "leaf_node"):
         assert np.array_equal(getattr(t, name), getattr(ff, name).numpy()), name
+
+
+# --------------------------------------------------------------------------- soft routing
+
+
+def test_soft_leaf_weights_sum_to_one_and_harden_to_the_traversed_leaf():
+    from cascade_torch.ops.trees import soft_leaf_weights, soft_path_matrix
+
+    g = torch.Generator().manual_seed(0)
+    X = torch.randn(300, 6, generator=g)
+    T, d = 3, 4
+    I = 2 ** d - 1
+    feature = torch.randint(0, 6, (T, I), generator=g)
+    threshold = torch.randn(T, I, generator=g)
+    threshold[0, 2] = float("inf")  # a node that always goes left
+    paths = soft_path_matrix(d)
+    width = torch.full((T, I), 0.3)
+    w = soft_leaf_weights(X, feature, threshold, width, paths)
+    assert w.shape == (300, T, 2 ** d) and torch.allclose(w.sum(2), torch.ones(300, T))
+    hard = soft_leaf_weights(X, feature, threshold, None, paths)
+    assert torch.equal(hard.sum(2), torch.ones(300, T)) and set(hard.unique().tolist()) == {0.0, 1.0}
+    # the leaf a plain walk reaches (x <= t goes left)
+    for t in range(T):
+        for i in range(0, 300, 37):
+            h = 0
+            while h < I:
+                h = 2 * h + (1 if X[i, feature[t, h]] <= threshold[t, h] else 2)
+            assert int(hard[i, t].argmax()) == h - I
+    narrow = soft_leaf_weights(X, feature, threshold, torch.full_like(width, 1e-6), paths)
+    assert (narrow.argmax(2) == hard.argmax(2)).float().mean() > 0.99
+    # gradients reach thresholds, none is NaN (the always-left node included)
+    thr = threshold.clone().requires_grad_(True)
+    soft_leaf_weights(X, feature, thr, width, paths)[..., 0].sum().backward()
+    assert torch.isfinite(thr.grad).all() and thr.grad.abs().sum() > 0
+    scripted = torch.jit.script(soft_leaf_weights)
+    assert torch.equal(scripted(X, feature, threshold, width, paths), w)
+    assert torch.equal(scripted(X, feature, threshold, None, paths), hard)
+
+
+def test_soft_path_matrix_lists_each_leafs_ancestors():
+    from cascade_torch.ops.trees import soft_path_matrix
+
+    assert soft_path_matrix(2).tolist() == [[0, 1], [0, 3 + 1], [3 + 0, 2], [3 + 0, 3 + 2]]
