@@ -22,7 +22,8 @@ What is minimised:
   all rows) and Adam steps on the per-frame quadratic model in between: its value and
   gradient equal the exact loss's at every re-linearisation, and a DOF the joints cannot
   see (a straight arm's twist) gets no gradient. ``fk_loss="exact"`` differentiates
-  ``skeleton.joints`` itself at every step (about 10x slower).
+  ``skeleton.joints`` itself at every step (slower: 10.4 against 6.2 s for a 2,000-row
+  left-arm stage, the same loss).
 - ``fit(X, Y, seed)``: the squared error to ``Y`` (a plain soft regression forest).
 
 Warm start (``warm_start: true``): a scikit-learn forest of the same depth is fitted on
@@ -346,9 +347,11 @@ class SoftTreeLearner:
         Y (N, D) is the objective's target, used by the warm start. Returns the hardened forest."""
         n = _rows(X)
         for name in ("q", "bones", "target_joints"):
-            if getattr(context, name).shape[0] != n:
-                raise ForestError(f"context.{name}: expected {n} rows like X, got {tuple(getattr(context, name).shape)}")
-        if context.output_scale.shape != (_as_float(Y, "Y").shape[1],) or context.dofs.shape != context.output_scale.shape:
+            got = tuple(getattr(context, name).shape)
+            if got[0] != n:
+                raise ForestError(f"context.{name}: expected {n} rows like X, got {got}")
+        D = _as_float(Y, "Y").shape[1]
+        if context.output_scale.shape != (D,) or context.dofs.shape != (D,):
             raise ForestError(f"context.dofs {tuple(context.dofs.shape)} and output_scale "
                               f"{tuple(context.output_scale.shape)}: expected one entry per column of Y")
         return self._fit(X, Y, seed, context)
@@ -388,7 +391,8 @@ class SoftTreeLearner:
         Returns:
             the loss curve: the exact loss over all rows at every re-linearisation point
             (for ``fit``: the squared error; for ``fk_loss="exact"``: the minibatch losses),
-            and the hardening figures (``_hardening``) where a joint loss was fitted.
+            and the hardening figures (mean joint errors of the soft ensemble at ``tau_end``, of its
+            hard routing before and after the hard steps) where a joint loss was fitted.
         """
         N = x.shape[0]
         active = ens.active()
