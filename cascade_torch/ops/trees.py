@@ -621,7 +621,7 @@ def soft_path_matrix(depth: int) -> Tensor:
 
 
 def soft_leaf_weights(x: Tensor, feature: Tensor, threshold: Tensor, width: Optional[Tensor],
-                      paths: Tensor) -> Tensor:
+                      paths: Tensor, clip: float = SOFT_LOGIT_CLIP) -> Tensor:
     """Leaf weights of complete soft trees of depth d (heap order, see ``soft_path_matrix``).
 
     Node ``h`` sends a sample right with probability ``sigmoid(z)``, ``z = (x[f_h] - t_h) /
@@ -637,6 +637,7 @@ def soft_leaf_weights(x: Tensor, feature: Tensor, threshold: Tensor, width: Opti
         threshold: (T, I) float32 (+inf: the node always sends left).
         width: (T, I) float32 > 0 routing widths, or None for hard routing.
         paths: (2**d, d) ``soft_path_matrix(d)``.
+        clip: bound of ``|z|`` (``SOFT_LOGIT_CLIP``).
 
     Returns:
         (B, T, 2**d) float32 leaf weights (leaf k is node I + k).
@@ -651,7 +652,7 @@ def soft_leaf_weights(x: Tensor, feature: Tensor, threshold: Tensor, width: Opti
         for _ in range(depth):
             leaf = 2 * leaf + 1 + go.gather(2, leaf).long()
         return torch.zeros(B, T, L, dtype=x.dtype, device=x.device).scatter_(2, leaf - I, 1.0)
-    z = ((xs - threshold) / width).clamp(-SOFT_LOGIT_CLIP, SOFT_LOGIT_CLIP)
+    z = ((xs - threshold) / width).clamp(-clip, clip)
     right = torch.nn.functional.softplus(-z)
     nlog = torch.cat((right + z, right), 2).view(B * T, 2 * I)
     return torch.exp(-nlog.index_select(1, paths.reshape(-1)).view(B * T, L, depth).sum(2)).view(B, T, L)
