@@ -56,10 +56,12 @@ from ..io.checkpoint import CheckpointError
 from ..io.integrity import tensors_sha256
 from ..learners.protocol import (
     Learner,
+    StageContext,
     stage_regressor_class,
     stage_regressor_kinds,
     supports_oob,
     supports_partition,
+    supports_stage_context,
 )
 from ..ops.foreground import foreground_points as grid_foreground_points
 from ..ops.foreground import grid_rays, mean_shift, person_found
@@ -73,12 +75,10 @@ from .objectives import (
     FEATURE_FRAMES,
     OBJECTIVES,
     Objective,
-    PoseGradient,
     line_search,
     make_objective,
     root_feature_frames,
     root_frame_from_joints,
-    stage_truth_joints,
     step_loss,
 )
 
@@ -938,14 +938,24 @@ class CascadeFitter:
         sel = slice(None) if rows is None else rows
         state, star = tr.state[sel], tr.star[sel]
         bones = tr.frames.bones if tr.frames.bones.dim() == 1 else tr.frames.bones[sel]
-        gt = (obj.target_joints(state, star, bones, dims, tr.gt[sel]) if isinstance(obj, PoseGradient)
-              else stage_truth_joints(self.skeleton, state, star, bones, dims))
+        gt = obj.stage_joints(state, star, bones, dims, tr.gt[sel])
         values = joint_space_leaves(obj, state, gt, bones, dims, leaf, inbag, reg.leaf_value, cfg.leaf_iters,
                                     cfg.gn_damping)
         reg.set_leaf_values_(values)
         if cfg.state_update != "oob":
             return None
         return partition_predictions(reg.leaf_value, leaf, inbag)
+    def _stage_context(self, tr: _Track, dims: Tensor, rows: Optional[Tensor], weight: Optional[Tensor]
+                       ) -> StageContext:
+        """What a `StageLearner` fits against: the learner's rows (all, or the subsample `rows`)."""
+        q, star, bones = tr.state, tr.star, tr.frames.bones
+        gt = tr.gt
+        if rows is not None:
+            q, star, bones, gt = q[rows], star[rows], bones[rows], gt[rows]
+        aim = self.objective.stage_joints(q, star, bones, dims, gt)
+        scale = torch.ones(dims.numel()) if weight is None else 1.0 / weight
+        return StageContext(q=q.contiguous(), dofs=dims, bones=bones.contiguous(), target_joints=aim.contiguous(),
+                            output_scale=scale.float(), kinematics=self.skeleton)
 
     # -------------------------------------------------------------------- fit
     def fit_stage(self) -> Dict[str, Any]:
@@ -998,6 +1008,8 @@ class CascadeFitter:
                                  f"forest); {type(self.learner).__name__} has none: set state_update='in_sample' "
                                  f"(model.cascade.state_update=in_sample)")
             reg, oob = self.learner.fit_oob(Xf, Yf, seed=seed)
+        elif supports_stage_context(self.learner) and obj.state_is_q:
+            reg = self.learner.fit_stage(Xf, Yf, seed=seed, context=self._stage_context(tr, dims, rows, weight))
         else:
             reg = _fit_learner(self.learner, Xf, Yf, seed)
         del Xf, Yf
@@ -1044,6 +1056,10 @@ class CascadeFitter:
                                 "loss_after": self._loss(tr), "line_search_evals": n_eval,
                                 "n_features": len(spec), "n_outputs": int(dims.numel()),
                                 "train": self._errors(tr)}
+        # a learner that reports on its own fit (soft trees: loss, hardening gap) adds scalars
+        for k, v in (getattr(self.learner, "last_fit", None) or {}).items():
+            if isinstance(v, (int, float)) and not isinstance(v, bool):
+                logs[f"learner_{k}"] = float(v)
         if self._val is not None:
             t = time.perf_counter()
             v = self._val

@@ -296,15 +296,6 @@ def damped_step(H: Tensor, g: Tensor, damping: float, prior: Optional[Tensor] = 
     return torch.linalg.solve(H + torch.diag_embed(lam), rhs.unsqueeze(-1)).squeeze(-1)
 
 
-def stage_truth_joints(skeleton: Skeleton, state: Tensor, state_star: Tensor, bones: Tensor, dims: Tensor
-                       ) -> Tensor:
-    """Joints (B, J, 3) of the stage's own ground truth `q^{s,*}` (Algorithm 1, line 3): the
-    current pose with the stage's DOF `dims` set to their true values."""
-    local = state.clone()
-    local[:, dims] = state_star[:, dims].to(state.dtype)
-    return skeleton.joints(local, bones)
-
-
 # ----------------------------------------------------------------- objectives
 class Objective:
     """What a stage regresses and how its output updates the state.
@@ -375,6 +366,14 @@ class Objective:
                gt_joints: Optional[Tensor] = None) -> Tensor:
         """Regression target (B, D) for the stage's `dims`."""
         raise NotImplementedError
+
+    def stage_joints(self, state: Tensor, state_star: Tensor, bones: Tensor, dims: Tensor,
+                     gt_joints: Optional[Tensor] = None) -> Tensor:
+        """Joints (B, J, 3) a stage of `dims` aims at (q states): those of Algorithm 1's
+        `q^{s,*}`, the current pose with the stage's DOF set to their true values."""
+        local = state.clone()
+        local[:, dims] = state_star[:, dims].to(state.dtype)
+        return self.skeleton.joints(local, bones)
 
     def apply(self, state: Tensor, dims: Tensor, step: Tensor) -> Tensor:
         """New state with `step` (B, D) added on `dims` (the caller scales by beta)."""
@@ -461,16 +460,17 @@ class PoseGradient(Objective):
             out[s: s + chunk] = damped_step(H, g, self.damping, p).to(state.dtype)
         return out
 
-    def target_joints(self, state: Tensor, state_star: Tensor, bones: Tensor, dims: Tensor,
-                      gt_joints: Optional[Tensor] = None) -> Tensor:
-        """The joints (B, J, 3) a stage's step aims at: the stage's own ground truth or the full truth."""
+    def stage_joints(self, state: Tensor, state_star: Tensor, bones: Tensor, dims: Tensor,
+                     gt_joints: Optional[Tensor] = None) -> Tensor:
+        """What the target's residual is taken against: `q^{s,*}`'s joints for
+        `target="stage"`, the true joints for "full"."""
         if self.target_mode == "stage":
-            return stage_truth_joints(self.skeleton, state, state_star, bones, dims)
+            return super().stage_joints(state, state_star, bones, dims, gt_joints)
         return self.skeleton.joints(state_star, bones) if gt_joints is None else gt_joints
 
     def target(self, state: Tensor, state_star: Tensor, bones: Tensor, dims: Tensor,
                gt_joints: Optional[Tensor] = None) -> Tensor:
-        gt = self.target_joints(state, state_star, bones, dims, gt_joints)
+        gt = self.stage_joints(state, state_star, bones, dims, gt_joints)
         if self.precondition == "gauss_newton":
             # several steps follow the arc of a large rotation instead of its tangent
             total = torch.zeros(state.shape[0], dims.numel(), dtype=state.dtype)

@@ -3,7 +3,7 @@
 import torch
 
 from cascade_torch.model.leaves import joint_space_leaves, partition_predictions
-from cascade_torch.model.objectives import EulerResidual, stage_truth_joints
+from cascade_torch.model.objectives import EulerResidual
 from cascade_torch.skeleton.definition import Skeleton
 
 
@@ -23,7 +23,7 @@ def _case(n=64, seed=0):
 def test_leaves_lower_each_leafs_joint_loss_and_reach_a_lone_frames_truth():
     sk, q, q_star, bones, dims = _case()
     obj = EulerResidual(sk)
-    gt = stage_truth_joints(sk, q, q_star, bones, dims)
+    gt = obj.stage_joints(q, q_star, bones, dims)
     n, T = q.shape[0], 2
     leaf = torch.stack([torch.arange(n) % 8, 8 + torch.arange(n)], 1)  # tree 0: 8 shared leaves, tree 1: one per frame
     inbag = torch.ones(n, T, dtype=torch.int32)
@@ -42,7 +42,7 @@ def test_leaves_lower_each_leafs_joint_loss_and_reach_a_lone_frames_truth():
 def test_leaves_are_the_same_for_any_thread_count():
     sk, q, q_star, bones, dims = _case(200, 1)
     obj = EulerResidual(sk)
-    gt = stage_truth_joints(sk, q, q_star, bones, dims)
+    gt = obj.stage_joints(q, q_star, bones, dims)
     g = torch.Generator().manual_seed(3)
     leaf = torch.randint(0, 16, (200, 3), generator=g) + torch.tensor([0, 16, 32])
     inbag = torch.randint(0, 3, (200, 3), generator=g, dtype=torch.int32)
