@@ -31,7 +31,6 @@ right). Thresholds are float32 rounded down from scikit-learn's float64 by
 ``floor_to_float32``, which makes the float32 comparison exact.
 """
 
-import math
 from dataclasses import dataclass
 from typing import Dict, List, Optional
 
