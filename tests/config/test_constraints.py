@@ -14,7 +14,8 @@ def test_python_defaults_are_the_yaml_defaults():
     from cascade_torch.learners.forest import ForestLearner
     from cascade_torch.model.cascade import CascadeConfig
 
-    assert CascadeConfig().to_dict() == {**cascade_defaults(), "init_noise": tuple(cascade_defaults()["init_noise"])}
+    assert CascadeConfig().to_dict() == {**cascade_defaults(), "init_noise": tuple(cascade_defaults()["init_noise"]),
+                                         "limb_probe_scale": tuple(cascade_defaults()["limb_probe_scale"])}
     f = ForestLearner()
     assert {k: getattr(f, k) for k in learner_defaults("forest")} == learner_defaults("forest")
     assert (f.max_features, f.min_samples_leaf, CascadeConfig().state_update) == (0.3, 5, "oob")
