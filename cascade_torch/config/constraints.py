@@ -21,6 +21,7 @@ from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple, Unio
 
 import torch
 
+from ..cluster.backend import BACKENDS
 from ..model.features import FEATURE_MODES
 from ..model.objectives import FEATURE_FRAMES, GN_PRIORS, OBJECTIVES, PRECONDITIONERS, TARGETS
 
@@ -375,6 +376,9 @@ TRAIN: Dict[str, Constraint] = {
     "threads": (Int(1), None),
     "n_log_images": (Int(0),),
     "trainer.max_stages": (Int(0), None),
+    "trainer.backend": (Options(BACKENDS),),
+    "trainer.scheduler": (Text("a Dask scheduler address (tcp://HOST:8786)"), None),
+    "trainer.n_workers": (Int(1, 1024, note=" (LocalCluster worker processes)"),),
     "trainer.callbacks.model_checkpoint.every_n_stages": (Int(1),),
     "trainer.callbacks.early_stopping.patience": (Int(1),),
     "trainer.callbacks.early_stopping.min_delta": (NON_NEGATIVE,),

@@ -145,6 +145,12 @@ def check_camera_body(cfg: Any) -> None:
 
 def check_trainer(cfg: Any) -> None:
     check(TRAIN, cfg)
+    if _get(cfg, "trainer.backend", "local") == "dask":
+        from ..cluster.backend import INSTALL_HINT, dask_available
+
+        if not dask_available():
+            raise ConfigError("trainer.backend", f"dask needs Dask distributed, which is not installed: "
+                                                 f"{INSTALL_HINT}")
 
 
 def _thresholds(cfg: Any, key: str = "accuracy_thresholds_cm") -> None:

@@ -327,8 +327,14 @@ class _Queue:
         return head
 
 
-def build(cfg: DictConfig) -> Dict[str, Any]:
+def build(cfg: DictConfig, client: Optional[Any] = None) -> Dict[str, Any]:
     """Build the dataset described by `cfg` (keys `data`, `camera`, `body`, `seed`).
+
+    Args:
+        cfg: the build config.
+        client: a Dask `distributed.Client`: its workers render the batches (each worker
+            process keeps one renderer, `_dask_render`) instead of this process or
+            `data.workers` processes; the files are byte-identical.
 
     Returns:
         The summary printed by the CLI (frames, clips, bytes_per_frame,
@@ -345,7 +351,7 @@ def build(cfg: DictConfig) -> Dict[str, Any]:
     if threads:
         torch.set_num_threads(threads)
     try:
-        return _build(cfg, s, t0)
+        return _build(cfg, s, t0, client)
     finally:
         torch.set_num_threads(old_threads)
 
@@ -396,7 +402,29 @@ def _pool_task(args: Tuple[Any, ...]) -> Tuple[Dict[str, Any], int]:
     return _WORKER(*args)
 
 
-def _build(cfg: DictConfig, s: Dict[str, Any], t0: float) -> Dict[str, Any]:
+_DASK_WORKERS: Dict[str, _RenderWorker] = {}
+
+
+def _dask_render(init: Tuple[Any, ...], task: Tuple[Any, ...]) -> Tuple[Dict[str, Any], int]:
+    """One render batch on a Dask worker; the worker process builds its renderer once per `init`."""
+    key = json.dumps(init, sort_keys=True, default=str)
+    worker = _DASK_WORKERS.get(key)
+    if worker is None:
+        worker = _DASK_WORKERS[key] = _RenderWorker(*init)
+    return worker(*task)
+
+
+class _DaskResult:
+    """A Dask future with the `get()` of `multiprocessing`'s AsyncResult."""
+
+    def __init__(self, future: Any) -> None:
+        self.future = future
+
+    def get(self) -> Any:
+        return self.future.result()
+
+
+def _build(cfg: DictConfig, s: Dict[str, Any], t0: float, client: Optional[Any] = None) -> Dict[str, Any]:
     seed = s["seed"]
     camera = _instantiate(cfg.get("camera"), "camera", None)
     if camera is None:
@@ -450,20 +478,21 @@ def _build(cfg: DictConfig, s: Dict[str, Any], t0: float) -> Dict[str, Any]:
         while len(pending) > block_until:
             res, meta = pending.popleft()
             with timer("wait_or_render"):
-                enc, edge = res.get() if pool is not None else res
+                enc, edge = res.get() if isinstance(res, _DaskResult) or pool is not None else res
             stats["frames_touching_border"] += edge
             with timer("write"):
                 writer.add_encoded(enc, *meta)
             bar.update(int(meta[0].shape[0]))
 
+    init = (cam_dict, s["noise"], s["threads"], s["scene"])
+    in_flight = max(1, sum(int(v) for v in client.nthreads().values())) if client is not None else 0
     try:
-        if n_workers > 0:
+        if client is None and n_workers > 0:
             import multiprocessing as mp
 
             # spawn: a forked child would inherit torch's thread pools in an undefined state.
-            pool = mp.get_context("spawn").Pool(n_workers, initializer=_pool_init,
-                                               initargs=(cam_dict, s["noise"], s["threads"], s["scene"]))
-        else:
+            pool = mp.get_context("spawn").Pool(n_workers, initializer=_pool_init, initargs=init)
+        elif client is None:
             local = _RenderWorker(cam_dict, s["noise"], None, s["scene"])
         with writer:
             queue = _Queue()
@@ -478,7 +507,11 @@ def _build(cfg: DictConfig, s: Dict[str, Any], t0: float) -> Dict[str, Any]:
                 floor = floor_heights(q, h, bones, body) if s["scene"] is not None else None
                 task = (q, bones, seed * 1_000_003 + n_batches, floor)
                 n_batches += 1
-                if pool is not None:
+                if client is not None:
+                    fut = client.submit(_dask_render, init, task, pure=False)
+                    pending.append((_DaskResult(fut), (q, bones, joints, clip, frame, view)))
+                    collect(2 * in_flight)
+                elif pool is not None:
                     pending.append((pool.apply_async(_pool_task, (task,)), (q, bones, joints, clip, frame, view)))
                     collect(2 * n_workers)
                 elif local is not None:
@@ -572,6 +605,7 @@ def _build(cfg: DictConfig, s: Dict[str, Any], t0: float) -> Dict[str, Any]:
                               "poses_total": poses_total, "poses_kept": poses_kept,
                               "views_per_pose": V, "min_joint_motion": s["min_joint_motion"],
                               "noise": noise_on, "workers": n_workers,
+                              "dask_worker_threads": in_flight,
                           "seconds_in": {k: round(v, 3) for k, v in seconds.items()}, **stats},
                     "source": {"kind": s["source"].get("kind"), "n_clips_available": len(source)},
                 })

@@ -144,8 +144,13 @@ class DepthDataModule:
         self._checked = True
         return True
 
-    def prepare_data(self) -> None:
+    def prepare_data(self, client: Optional[Any] = None) -> None:
         """Build the dataset into the cache unless it is there (or `data.path` is given).
+
+        Args:
+            client: a Dask `distributed.Client` whose workers render the frames
+                (`trainer.backend=dask`); None renders as `data.workers` says. The bytes
+                are the same either way.
 
         Either way the dataset's files are first compared with the checksums of its
         manifest (`data.verify`: full by default, once per run; quick; none): a damaged
@@ -180,7 +185,7 @@ class DepthDataModule:
             })
             log.info("building dataset %s into %s", self.data_cfg.get("name", ""), self.path)
             t0 = time.perf_counter()
-            summary = build(cfg)
+            summary = build(cfg, client=client)
             self.build_seconds = time.perf_counter() - t0
             self.built_now = True
             self._checked = True  # just written and renamed into place by this process

@@ -29,6 +29,7 @@ import time
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence
 
+from ..cluster.backend import ComputeBackend, compute_backend
 from ..io.atomic import PathLike
 from ..io.checkpoint import CHECKPOINT_FORMAT, CheckpointError, load_checkpoint, plain_data, save_checkpoint
 from .callbacks import Callback, ModelCheckpoint, ProgressBar
@@ -56,6 +57,11 @@ class Trainer:
             restored from a checkpoint); None = all of the module's stages.
         enable_progress_bar: add a tqdm `ProgressBar`.
         enable_checkpointing: add a `ModelCheckpoint` when none is given.
+        backend: where `fit` builds the dataset and fits the forests: "local" or "dask"
+            (`cluster.backend.compute_backend`); None: conf/trainer/default.yaml's value.
+        scheduler: address of a running Dask scheduler, or None for a `LocalCluster` the
+            fit starts and closes (backend "dask" only).
+        n_workers: worker processes of that LocalCluster; None: the YAML's value.
     """
 
     def __init__(
@@ -66,6 +72,9 @@ class Trainer:
         max_stages: Optional[int] = None,
         enable_progress_bar: bool = True,
         enable_checkpointing: bool = True,
+        backend: Optional[str] = None,
+        scheduler: Optional[str] = None,
+        n_workers: Optional[int] = None,
     ) -> None:
         if max_stages is not None and int(max_stages) < 0:
             raise ValueError(f"max_stages must be >= 0 or None, got {max_stages}")
@@ -81,6 +90,13 @@ class Trainer:
         self.callbacks = ([c for c in self.callbacks if not isinstance(c, ModelCheckpoint)]
                           + [c for c in self.callbacks if isinstance(c, ModelCheckpoint)])
         self.logger = logger
+        if backend is None or n_workers is None:
+            from ..config.defaults import node_defaults
+
+            yaml = node_defaults("trainer")
+            backend = yaml["backend"] if backend is None else backend
+            n_workers = yaml["n_workers"] if n_workers is None else n_workers
+        self.backend, self.scheduler, self.n_workers = str(backend), scheduler, int(n_workers)
         self.default_root_dir = Path(default_root_dir)
         self.max_stages = None if max_stages is None else int(max_stages)
         self.history: List[Dict[str, Any]] = []
@@ -160,47 +176,8 @@ class Trainer:
         self.module, self.datamodule = module, datamodule
         self.fitting, self.state = True, "fitting"
         try:
-            datamodule.prepare_data()
-            datamodule.setup("fit")
-            module.setup(datamodule, "fit")
-            if ckpt_path is not None:
-                self._restore(ckpt_path)
-            if self.logger is not None:
-                # Stage k logs at step k; a killed process may have logged stage k + 1 without
-                # checkpointing it: TensorBoard drops those events of the old file.
-                self.logger.set_purge_step(self.global_step + 1 if ckpt_path is not None else None)
-                if self.config_text and ckpt_path is None:  # a resumed run's config is already there
-                    self.logger.log_text("config", self.config_text)
-            if hasattr(module, "set_progress_hook"):
-                module.set_progress_hook(self._progress)
-            self._call("on_fit_start")
-            while not module.done and (self.max_stages is None or module.stages_done < self.max_stages):
-                info = module.next_stage_info()
-                self._call("on_stage_start", info)
-                t0 = time.perf_counter()
-                self.between_stages = False
-                logs = module.training_stage()
-                self.between_stages = True
-                dt = time.perf_counter() - t0
-                self.fit_time_s += dt
-                logs = dict(logs)
-                logs.setdefault("stage", info.get("stage"))
-                logs.setdefault("group", info.get("group"))
-                logs["stage_time_s"] = dt
-                self.history.append(plain_data(logs))
-                self.callback_metrics = logs
-                if self.logger is not None:
-                    self.logger.log_metrics(self._scalars(logs), step=self.global_step)
-                left = module.n_stages - module.stages_done
-                eta = self.fit_time_s / max(1, len(self.history)) * left
-                log.info("stage %d/%d %s: %s; about %s left", self.global_step, module.n_stages, logs.get("group"),
-                         ", ".join(f"{k}={v:.4g}" for k, v in logs.items()
-                                   if isinstance(v, float) and not k.startswith("time")), _duration(eta))
-                self._call("on_stage_end", logs)
-                self._call("on_validation_end", {k: v for k, v in logs.items() if k.startswith("val")})
-            if module.done:
-                self._call("on_fit_end")
-            self.state = "finished" if module.done else "stopped"
+            with compute_backend(self.backend, self.scheduler, self.n_workers) as backend:
+                self._fit(module, datamodule, ckpt_path, backend)
         except BaseException as e:
             self.state = "interrupted"
             self._call("on_exception", e)
@@ -210,6 +187,53 @@ class Trainer:
             self.between_stages = True
             if self.logger is not None:
                 self.logger.flush()
+
+    def _fit(self, module: Any, datamodule: Any, ckpt_path: Optional[PathLike], backend: ComputeBackend) -> None:
+        """The body of `fit`, on `backend` (its Dask client builds the dataset, its joblib fits the forests)."""
+        if backend.client is not None:
+            datamodule.prepare_data(client=backend.client)
+        else:
+            datamodule.prepare_data()
+        datamodule.setup("fit")
+        module.setup(datamodule, "fit")
+        if ckpt_path is not None:
+            self._restore(ckpt_path)
+        if self.logger is not None:
+            # Stage k logs at step k; a killed process may have logged stage k + 1 without
+            # checkpointing it: TensorBoard drops those events of the old file.
+            self.logger.set_purge_step(self.global_step + 1 if ckpt_path is not None else None)
+            if self.config_text and ckpt_path is None:  # a resumed run's config is already there
+                self.logger.log_text("config", self.config_text)
+        if hasattr(module, "set_progress_hook"):
+            module.set_progress_hook(self._progress)
+        self._call("on_fit_start")
+        while not module.done and (self.max_stages is None or module.stages_done < self.max_stages):
+            info = module.next_stage_info()
+            self._call("on_stage_start", info)
+            t0 = time.perf_counter()
+            self.between_stages = False
+            logs = module.training_stage()
+            self.between_stages = True
+            dt = time.perf_counter() - t0
+            self.fit_time_s += dt
+            logs = dict(logs)
+            logs.setdefault("stage", info.get("stage"))
+            logs.setdefault("group", info.get("group"))
+            logs["stage_time_s"] = dt
+            self.history.append(plain_data(logs))
+            self.callback_metrics = logs
+            if self.logger is not None:
+                self.logger.log_metrics(self._scalars(logs), step=self.global_step)
+            left = module.n_stages - module.stages_done
+            eta = self.fit_time_s / max(1, len(self.history)) * left
+            log.info("stage %d/%d %s: %s; about %s left", self.global_step, module.n_stages, logs.get("group"),
+                     ", ".join(f"{k}={v:.4g}" for k, v in logs.items()
+                               if isinstance(v, float) and not k.startswith("time")), _duration(eta))
+            self._call("on_stage_end", logs)
+            self._call("on_validation_end", {k: v for k, v in logs.items() if k.startswith("val")})
+        if module.done:
+            self._call("on_fit_end")
+        self.state = "finished" if module.done else "stopped"
 
     @staticmethod
     def _scalars(logs: Mapping[str, Any]) -> Dict[str, float]:

@@ -6,6 +6,14 @@ default_root_dir: ${paths.output_dir}
 max_stages: null
 enable_progress_bar: true
 enable_checkpointing: true
+# Where the dataset is rendered and the forests' trees are fitted: local (this process,
+# scikit-learn's joblib threads) or dask (cascade_torch.cluster.backend; needs
+# `pip install -e '.[cluster]'`). Same bytes either way.
+backend: local
+# A running Dask scheduler (tcp://HOST:8786); null: a LocalCluster of n_workers
+# single-threaded worker processes, started and closed by the run.
+scheduler: null
+n_workers: 2
 
 callbacks:
   model_checkpoint:

@@ -1,0 +1,1 @@
+"""Where the heavy work runs: this process (local) or a Dask cluster (`trainer.backend=dask`)."""
