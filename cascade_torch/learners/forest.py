@@ -516,7 +516,13 @@ def oob_predictions(estimator: Any, X: np.ndarray) -> np.ndarray:
         count[out] += 1
     never = count == 0
     if never.any():
-        total[never] = estimator.predict(X[never]).reshape(-1, estimator.n_outputs_)
+        # the trees' mean in tree order: the estimator's own predict adds its trees up in
+        # whatever order its threads finish, which changes the last bits with n_jobs
+        xs = X[never]
+        full = np.zeros((xs.shape[0], estimator.n_outputs_))
+        for tree in estimator.estimators_:
+            full += tree.predict(xs).reshape(-1, estimator.n_outputs_)
+        total[never] = full / len(estimator.estimators_)
         count[never] = 1
     return total / count[:, None]
 
