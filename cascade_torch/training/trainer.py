@@ -91,11 +91,12 @@ class Trainer:
                           + [c for c in self.callbacks if isinstance(c, ModelCheckpoint)])
         self.logger = logger
         if backend is None or n_workers is None:
-            from ..config.defaults import node_defaults
+            from ..config.defaults import composed_defaults
 
-            yaml = node_defaults("trainer")
-            backend = yaml["backend"] if backend is None else backend
-            n_workers = yaml["n_workers"] if n_workers is None else n_workers
+            # only these keys: the node's paths resolve in a Hydra run alone
+            yaml = composed_defaults("train").trainer
+            backend = yaml.backend if backend is None else backend
+            n_workers = yaml.n_workers if n_workers is None else n_workers
         self.backend, self.scheduler, self.n_workers = str(backend), scheduler, int(n_workers)
         self.default_root_dir = Path(default_root_dir)
         self.max_stages = None if max_stages is None else int(max_stages)
