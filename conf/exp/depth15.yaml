@@ -11,6 +11,20 @@ defaults:
   - override /learner: forest
   - override /model/stages: s5_10_5
 
+# Extremely randomised trees (one random threshold per tried feature instead of the best of
+# a sort) on bootstrap samples (the out-of-bag state updates need them), trying 60 % of the
+# 400 features per split: measured on a 4,000-frame build of this experiment (2,990
+# training frames, 35 stages, tools/profile_stages.py) 52 s of CPU instead of 179 s for
+# random forests with max_features 0.3 (tree fitting 29 s instead of 156 s), validation
+# error 9.91 cm against 9.73 cm. Extra trees with 0.3: 44 s, 10.14 cm; with 1.0: 73 s,
+# 10.57 cm; with 0.3 of 800 features: 63 s, 9.84 cm. At data.max_frames=20000 this setting
+# tests at 13.95 cm on held-out clips (random forests: 14.25 cm) after about 450 s of CPU
+# (README, "Scaling out").
+learner:
+  kind: extra
+  bootstrap: true
+  max_features: 0.6
+
 data:
   max_frames: 200000
   # About 20 K distinct poses survive the 5 cm near-duplicate filter; ten views each
