@@ -85,7 +85,8 @@ def test_module_fits_stages_resumes_exactly_and_evaluates(dm, tmp_path):
     assert m.n_stages == 2 and m.stages_done == 0 and m.next_stage_info() == {"stage": 0, "group": "root"}
     logs = m.training_stage()
     assert logs["group"] == "root" and logs["loss_after"] <= logs["loss_before"]
-    assert set(logs["val_error_cm_by_group"]) == {"root", "torso", "left_arm", "right_arm", "left_leg", "right_leg"}
+    assert set(logs["val_error_cm_by_group"]) == {"root", "torso", "left_arm", "right_arm", "left_leg", "right_leg",
+                                                  "body"}
     assert logs["val_group_error_cm"] == logs["val_error_cm_by_group"]["root"]
     state = m.state_dict()
     while not m.done:
