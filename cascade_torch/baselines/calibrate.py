@@ -211,7 +211,8 @@ def bones_from_joints(joints: Tensor, skeleton: Skeleton, height: Optional[float
     return torch.cat([lengths, default[nl:] * s]).float()
 
 
-def _check_frames(depth_tpose: Tensor, camera: Camera, classifier: BodyPartPoseEstimator) -> Tensor:
+def _as_frames(depth_tpose: Tensor, camera: Camera) -> Tensor:
+    """(B, H, W) T-pose frames of `camera` from (H, W) or (B, H, W); CalibrationError otherwise."""
     if not isinstance(depth_tpose, Tensor) or depth_tpose.dim() not in (2, 3):
         got = list(depth_tpose.shape) if isinstance(depth_tpose, Tensor) else type(depth_tpose).__name__
         raise CalibrationError(f"depth_tpose must be (H, W) or (B, H, W), got {got}")
@@ -219,6 +220,11 @@ def _check_frames(depth_tpose: Tensor, camera: Camera, classifier: BodyPartPoseE
     if d.shape[0] == 0 or tuple(d.shape[1:]) != (camera.height, camera.width):
         raise CalibrationError(f"depth_tpose frames must be ({camera.height}, {camera.width}) for this camera, "
                                f"got {list(depth_tpose.shape)}")
+    return d
+
+
+def _check_frames(depth_tpose: Tensor, camera: Camera, classifier: BodyPartPoseEstimator) -> Tensor:
+    d = _as_frames(depth_tpose, camera)
     if camera.to_dict() != classifier.camera.to_dict():
         raise CalibrationError(f"camera {camera.to_dict()} differs from the estimator's {classifier.camera.to_dict()}")
     empty = ~((d < BACKGROUND) & (d > 0)).flatten(1).any(1)
@@ -400,13 +406,7 @@ def calibrate_from_height(depth_tpose: Tensor, camera: Camera, skeleton: Skeleto
     Raises:
         CalibrationError: bad shapes, or a frame without foreground.
     """
-    if not isinstance(depth_tpose, Tensor) or depth_tpose.dim() not in (2, 3):
-        got = list(depth_tpose.shape) if isinstance(depth_tpose, Tensor) else type(depth_tpose).__name__
-        raise CalibrationError(f"depth_tpose must be (H, W) or (B, H, W), got {got}")
-    d = depth_tpose.unsqueeze(0) if depth_tpose.dim() == 2 else depth_tpose
-    if d.shape[0] == 0 or tuple(d.shape[1:]) != (camera.height, camera.width):
-        raise CalibrationError(f"depth_tpose frames must be ({camera.height}, {camera.width}) for this camera, "
-                               f"got {list(depth_tpose.shape)}")
+    d = _as_frames(depth_tpose, camera)
     h = foreground_height(d.float(), camera)
     if bool((h <= 0).any()):
         raise CalibrationError(f"T-pose frames {(h <= 0).nonzero().flatten().tolist()} have no foreground "
