@@ -71,6 +71,8 @@ def draw_curves(
     size: Tuple[int, int] = (960, 600),
     markers: bool = False,
     legend: str = "top-left",
+    points: Sequence[Tuple[int, Sequence[float], Sequence[float]]] = (),
+    note: str = "",
 ) -> np.ndarray:
     """Draw line curves with axes, ticks, grid and a legend.
 
@@ -79,6 +81,9 @@ def draw_curves(
         x_range, y_range: axis limits; None = the data's range (with a margin for y).
         size: (width, height) of the picture in pixels.
         legend: "top-left" or "top-right" corner of the plot area.
+        points: (curve index, xs, ys): reference points (e.g. a paper's quoted values)
+            drawn as hollow squares in that curve's colour, without lines.
+        note: one line of text under the title (e.g. what the squares are).
 
     Returns:
         (H, W, 3) uint8 BGR image.
@@ -122,7 +127,9 @@ def draw_curves(
                 cv2.putText(img, label, (p[0] - tw - 8, p[1] + 5), _FONT, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
             t += step
     cv2.rectangle(img, (left, top), (left + pw, top + ph), (0, 0, 0), 1)
-    cv2.putText(img, title, (left, 30), _FONT, 0.65, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, title, (left, 24 if note else 30), _FONT, 0.65, (0, 0, 0), 1, cv2.LINE_AA)
+    if note:
+        cv2.putText(img, note, (left, 42), _FONT, 0.42, (90, 90, 90), 1, cv2.LINE_AA)
     (tw, _), _ = cv2.getTextSize(xlabel, _FONT, 0.5, 1)
     cv2.putText(img, xlabel, (left + (pw - tw) // 2, h - 18), _FONT, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     # Vertical y label: draw horizontally on a strip and rotate it.
@@ -144,6 +151,13 @@ def draw_curves(
         if markers or len(pts) == 1:
             for p in pts:
                 cv2.circle(plot, p, 4, colour, -1, cv2.LINE_AA)
+    for i, xs, ys in points:
+        colour = _PALETTE[i % len(_PALETTE)]
+        for x, y in zip(xs, ys):
+            if math.isfinite(float(x)) and math.isfinite(float(y)):
+                q = px(float(x), float(y))
+                q = (q[0] - left, q[1] - top)
+                cv2.rectangle(plot, (q[0] - 6, q[1] - 6), (q[0] + 6, q[1] + 6), colour, 2, cv2.LINE_AA)
     img[top:top + ph + 1, left:left + pw + 1] = plot
     cv2.rectangle(img, (left, top), (left + pw, top + ph), (0, 0, 0), 1)
 
@@ -179,6 +193,93 @@ def _read_overrides(run: Path, metrics: Dict) -> List[str]:
 def _split(override: str) -> Tuple[str, str]:
     key, _, value = override.lstrip("+~").partition("=")
     return key, value
+
+
+def draw_bars(
+    groups: Sequence[str],
+    series: Sequence[Tuple[str, Sequence[float]]],
+    title: str,
+    ylabel: str,
+    hlines: Sequence[Tuple[int, float, str]] = (),
+    size: Tuple[int, int] = (1400, 620),
+) -> np.ndarray:
+    """Draw a grouped bar chart (one group per x label, one bar per series).
+
+    Args:
+        groups: x labels, G of them (drawn rotated under the axis).
+        series: (label, G values) per series; non-finite values leave a gap.
+        hlines: (series index, y, label): dashed horizontal reference lines in that
+            series' colour (e.g. a paper's mean), named in the legend.
+        size: (width, height) of the picture in pixels.
+
+    Returns:
+        (H, W, 3) uint8 BGR image.
+    """
+    w, h = size
+    img = np.full((h, w, 3), 255, np.uint8)
+    left, right, top, bottom = 80, 24, 48, 110
+    pw, ph = w - left - right, h - top - bottom
+    vals = [float(v) for _, vs in series for v in vs if math.isfinite(float(v))]
+    vals += [float(y) for _, y, _ in hlines]
+    y1 = max(vals, default=1.0) * 1.08 or 1.0
+
+    def py(y: float) -> int:
+        return int(round(top + (1 - y / y1) * ph))
+
+    step = _nice_step(y1)
+    t = 0.0
+    while t <= y1 + 1e-9:
+        cv2.line(img, (left, py(t)), (left + pw, py(t)), (230, 230, 230), 1)
+        label = _fmt(t, step)
+        (tw, _), _ = cv2.getTextSize(label, _FONT, 0.45, 1)
+        cv2.putText(img, label, (left - tw - 8, py(t) + 5), _FONT, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
+        t += step
+    cv2.putText(img, title, (left, 30), _FONT, 0.65, (0, 0, 0), 1, cv2.LINE_AA)
+    (tw, th), _ = cv2.getTextSize(ylabel, _FONT, 0.5, 1)
+    strip = np.full((th + 10, tw + 10, 3), 255, np.uint8)
+    cv2.putText(strip, ylabel, (5, th + 3), _FONT, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    strip = cv2.rotate(strip, cv2.ROTATE_90_COUNTERCLOCKWISE)
+    sy = max(0, top + (ph - strip.shape[0]) // 2)
+    img[sy:sy + strip.shape[0], 8:8 + strip.shape[1]] = strip[: h - sy]
+    n, k = max(len(groups), 1), max(len(series), 1)
+    gw = pw / n
+    bw = max(1, int(gw * 0.8 / k))
+    for g, name in enumerate(groups):
+        gx = left + g * gw + gw * 0.1
+        for s, (_, vs) in enumerate(series):
+            v = float(vs[g]) if g < len(vs) else float("nan")
+            if math.isfinite(v):
+                x = int(round(gx + s * bw))
+                cv2.rectangle(img, (x, py(v)), (x + bw - 1, py(0.0)), _PALETTE[s % len(_PALETTE)], -1)
+        (tw, th), _ = cv2.getTextSize(name, _FONT, 0.42, 1)
+        strip = np.full((th + 8, tw + 8, 3), 255, np.uint8)
+        cv2.putText(strip, name, (4, th + 2), _FONT, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+        strip = cv2.rotate(strip, cv2.ROTATE_90_COUNTERCLOCKWISE)[: bottom - 8]
+        cx = int(round(left + (g + 0.5) * gw - strip.shape[1] / 2))
+        if 0 <= cx and cx + strip.shape[1] <= w:
+            img[top + ph + 4:top + ph + 4 + strip.shape[0], cx:cx + strip.shape[1]] = strip
+    for s, y, _ in hlines:
+        colour = _PALETTE[s % len(_PALETTE)]
+        for x in range(left, left + pw, 16):
+            cv2.line(img, (x, py(y)), (min(x + 9, left + pw), py(y)), colour, 2, cv2.LINE_AA)
+    cv2.rectangle(img, (left, top), (left + pw, top + ph), (0, 0, 0), 1)
+    entries = [(lab, s, False) for s, (lab, _) in enumerate(series)] + [(lab, s, True) for s, _, lab in hlines]
+    if entries:
+        widths = [cv2.getTextSize(lab, _FONT, 0.45, 1)[0][0] for lab, _, _ in entries]
+        lw, lh = max(widths) + 50, 20 * len(entries) + 10
+        lx, ly = left + 10, top + 10
+        cv2.rectangle(img, (lx, ly), (lx + lw, ly + lh), (255, 255, 255), -1)
+        cv2.rectangle(img, (lx, ly), (lx + lw, ly + lh), (160, 160, 160), 1)
+        for i, (label, s, dashed) in enumerate(entries):
+            yy = ly + 18 + 20 * i
+            colour = _PALETTE[s % len(_PALETTE)]
+            if dashed:
+                for x in (lx + 8, lx + 24):
+                    cv2.line(img, (x, yy - 4), (x + 9, yy - 4), colour, 2, cv2.LINE_AA)
+            else:
+                cv2.rectangle(img, (lx + 8, yy - 10), (lx + 34, yy), colour, -1)
+            cv2.putText(img, label, (lx + 40, yy), _FONT, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    return img
 
 
 def collect_runs(sweep_dir: Path) -> List[Dict]:
