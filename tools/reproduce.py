@@ -563,7 +563,11 @@ def write_report(scale: Scale, data_kind: str, command: str, runs: Dict[str, Dic
                     f" here** (fast runtime, TorchScript, this machine).")
     lines += ["## Table 1: computing efficiency", "", _md_table(header, rows), "",
               "Cascades: `python -m cascade_torch.export` then `python -m cascade_torch.bench threads=2 "
-              "batch_size=256` on the exported TorchScript file.", "", verdicts[-1], ""]
+              "batch_size=256` on the exported TorchScript file. The angle models run on the fast runtime "
+              "(`runtime/compile.py`); a joint-position model's state is joint positions, not angles, so it "
+              "exports as the scripted eager cascade, which is why it is the slower one here (the paper's is "
+              "faster: no forward kinematics). Timings share the machine with whatever else runs on it.", "",
+              verdicts[-1], ""]
 
     # Both protocols.
     clip, rnd = runs[by_tag["base"]], runs[by_tag["protocol=random_frame"]]
