@@ -55,7 +55,7 @@ from ..ops.trees import ForestError, TreeArrays, soft_leaf_weights, soft_path_ma
 from .forest import FlatForest, fit_forest
 from .protocol import StageContext
 
-__all__ = ["SoftTreeLearner", "SoftEnsemble", "heap_from_trees", "harden"]
+__all__ = ["SoftTreeLearner", "SoftEnsemble", "heap_from_trees", "harden", "Adam", "single_thread"]
 
 ArrayLike = Union[np.ndarray, Tensor]
 
@@ -241,7 +241,7 @@ def _exact_fk_loss(ctx: StageContext) -> Callable[[Tensor, Tensor], Tensor]:
     return loss
 
 
-class _Adam:
+class Adam:
     """Adam (Kingma & Ba) with bias correction on a few tensors; a parameter without a
     gradient this step is left alone. (torch.optim's Adam would import torch._dynamo, seconds
     of start-up per process, for what these few lines do.)"""
@@ -266,7 +266,7 @@ class _Adam:
 
 
 @contextlib.contextmanager
-def _single_thread() -> Iterator[None]:
+def single_thread() -> Iterator[None]:
     """One intra-op thread while fitting: reductions then split the same way at any caller's count."""
     n = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -363,7 +363,7 @@ class SoftTreeLearner:
             raise ForestError(f"X and Y: expected the same non-zero number of rows, got {x.shape[0]} and {y.shape[0]}")
         seed = int(self.seed if seed is None else seed)
         t0 = time.perf_counter()
-        with _single_thread():
+        with single_thread():
             ens = self._initial(x, y, seed)
             curve, gap = self._optimise(ens, x, y, ctx, torch.Generator().manual_seed(seed))
         forest = FlatForest(*_tree_lists(harden(ens)), x.shape[1], leaf_dtype=self.leaf_dtype,
@@ -401,7 +401,7 @@ class SoftTreeLearner:
         yscale = y.std(0).clamp_min(1e-6) if N > 1 else torch.ones(y.shape[1])
         t_par = torch.zeros_like(base, requires_grad=True)
         v_par = (ens.leaf / yscale).clone().requires_grad_(True)
-        opt = _Adam([(t_par, self.lr_threshold), (v_par, self.lr)])
+        opt = Adam([(t_par, self.lr_threshold), (v_par, self.lr)])
         inf = torch.full((), math.inf)
 
         def thresholds() -> Tensor:
