@@ -384,6 +384,15 @@ SOFT_TREES: Dict[str, Constraint] = {
 }
 """`learner` (conf/learner/soft.yaml) / `learners.soft.SoftTreeLearner`."""
 
+BACKFIT: Dict[str, Constraint] = {
+    "enabled": (Boolean(),),
+    "epochs": (Int(0),),
+    "lr": (POSITIVE,),
+    "batch_size": (Int(1),),
+    "patience": (Int(1),),
+}
+"""`trainer.callbacks.backfit` (conf/trainer/default.yaml) / `model.backfit.BackfitConfig`."""
+
 FLAT_FOREST: Dict[str, Constraint] = {
     "strategy": (Options(("auto", "matmul", "walk")),),
     "n_features": (Int(1),),
@@ -429,6 +438,7 @@ TRAIN: Dict[str, Constraint] = {
     "trainer.callbacks.model_checkpoint.every_n_stages": (Int(1),),
     "trainer.callbacks.early_stopping.patience": (Int(1),),
     "trainer.callbacks.early_stopping.min_delta": (NON_NEGATIVE,),
+    **{f"trainer.callbacks.backfit.{k}": v for k, v in BACKFIT.items()},
     "model.eval_batch_size": (Int(1),),
 }
 """Top-level and trainer keys of `train`."""

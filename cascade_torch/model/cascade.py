@@ -41,7 +41,7 @@ import logging
 import os
 import time
 from dataclasses import dataclass
-from typing import Any, Dict, List, Optional, Tuple, Union
+from typing import TYPE_CHECKING, Any, Dict, List, Optional, Tuple, Union
 
 import torch
 from torch import Tensor, nn
@@ -67,7 +67,7 @@ from ..ops.foreground import foreground_points as grid_foreground_points
 from ..ops.foreground import grid_rays, mean_shift, person_found
 from ..ops.probes import features_from_image, probe_matrix
 from ..skeleton.definition import Skeleton
-from .features import FEATURE_MODES, FeatureSpec, _intrinsics, compute_features, sample_features
+from .features import FEATURE_MODES, FeatureSpec, _intrinsics, sample_features, stage_features
 from .inputs import check_camera, check_inputs
 from .init import DEFAULT_ROOT, fit_root_offset, foreground_points, pose_from_mode, root_mode
 from .leaves import joint_space_leaves, partition_predictions
@@ -81,6 +81,9 @@ from .objectives import (
     root_frame_from_joints,
     step_loss,
 )
+
+if TYPE_CHECKING:
+    from .backfit import BackfitConfig
 
 log = logging.getLogger("cascade_torch.model")
 
@@ -794,19 +797,6 @@ def _as_frameset(x: Optional[Frames]) -> Optional[FrameSet]:
     raise TypeError(f"expected a FrameSet or DepthDataset, got {type(x).__name__}")
 
 
-def stage_features(objective: Objective, spec: FeatureSpec, state: Tensor, bones: Tensor, depth: DepthSource,
-                   camera: Any, chunk: int = 4096, mode: str = "depth_difference", clip: float = 0.5) -> Tensor:
-    """(N, F) features of a stage for every frame, frames computed chunk by chunk."""
-    N = state.shape[0]
-    out = torch.empty(N, len(spec), dtype=torch.float32)
-    for s in range(0, N, chunk):
-        e = min(N, s + chunk)
-        R, p = objective.frames(state[s:e], bones[s:e])
-        out[s:e] = compute_features(spec, R, p, source_select(depth, torch.arange(s, e)), camera, mode=mode,
-                                    clip=clip)
-    return out
-
-
 class _Track:
     """State of one frame set during fitting."""
 
@@ -817,6 +807,8 @@ class _Track:
                                                                                             frames.bones)
         self.star = objective.star_state(frames.q_star, frames.bones)
         self.state = objective.init_state(q0, frames.bones)
+        # where the frames started, for back-fitting (recomputed from the frames on resume)
+        self.state0 = self.state.clone()
 
 
 class CascadeFitter:
@@ -1072,6 +1064,52 @@ class CascadeFitter:
             times["val"] = time.perf_counter() - t
         logs["seconds"] = times
         return logs
+
+    # ---------------------------------------------------------------- back-fitting
+    def backfit(self, cfg: "BackfitConfig", on_epoch: Optional[Any] = None) -> Dict[str, Any]:
+        """Fine-tune every stage's leaf values on the final joint loss (`model.backfit`), in place.
+
+        The training frames are routed through the stages from their initial poses; every
+        epoch is judged by the validation frames run through the stages again (features
+        recomputed), and the best epoch is kept (the fitted cascade included). The fitter's
+        states stay those of the stage-wise fit.
+
+        Args:
+            cfg: a `model.backfit.BackfitConfig`.
+            on_epoch: called with each epoch's logs (`model.backfit.backfit`).
+
+        Returns:
+            the summary of `model.backfit.backfit`, plus `routing_seconds`.
+
+        Raises:
+            RuntimeError: stages are left to fit. ValueError: a stage is no forest.
+        """
+        from .backfit import backfit, check_stages, replay, route
+
+        if not self.done:
+            raise RuntimeError(f"back-fitting needs the whole cascade: {self.stage_index} of {self.n_stages} "
+                               f"stages are fitted")
+        stages = list(self.model.stages)
+        check_stages(stages)
+        obj, tr, v = self.objective, self._train, self._val
+        t = time.perf_counter()
+        from ..learners.soft import single_thread
+
+        with single_thread():  # the same features as at any thread count
+            routing = route(obj, stages, tr.state0, tr.frames, self.camera, tr.gt)
+            val = None if v is None else route(obj, stages, v.state0, v.frames, self.camera, v.gt)
+        routing_seconds = time.perf_counter() - t
+        validate = None
+        if v is not None:
+            def validate() -> float:
+                with single_thread():
+                    state, _ = replay(obj, stages, v.state0, v.frames, self.camera)
+                J = obj.joints(state, v.frames.bones)
+                return exact_mean((J.double() - v.gt.double()).norm(dim=-1)) * 100.0
+        seed = derived_seed(self.cfg.seed, self.n_stages, "backfit")
+        out = backfit(obj, stages, routing, cfg, seed, validate=validate, val=val, on_epoch=on_epoch)
+        out["routing_seconds"] = routing_seconds
+        return out
 
     # ------------------------------------------------------------------ resume
     def state_dict(self) -> Dict[str, Any]:

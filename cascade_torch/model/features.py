@@ -22,14 +22,15 @@ array), which never builds full images.
 """
 
 from dataclasses import dataclass
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor
 
-from ..data.compact import CompactDepth, DepthSource, source_len
+from ..data.compact import CompactDepth, DepthSource, source_len, source_select
 from ..ops.probes import combine_probes, probe_matrix, probe_points, project_probes, read_image
 from ..skeleton.definition import DEFAULT_LENGTHS, DEFAULT_RADII, LENGTH_NAMES, RADIUS_NAMES, Skeleton
+from .objectives import Objective
 
 # --------------------------------------------------------------------------- Eq. 8
 # Each anchor joint belongs to one body part; the part's (bone length, segment
@@ -265,4 +266,21 @@ def compute_features(
             d = depth_source.select(torch.arange(s, e)).read_points(X, intr)
         # read_points leaves z in place (only clamped at 1e-6, where d is BACKGROUND anyway)
         out[s:e] = combine_probes(d, X[2], m, clip)
+    return out
+
+
+def stage_features(objective: Objective, spec: FeatureSpec, state: Tensor, bones: Tensor, depth: DepthSource,
+                   camera: Any, chunk: int = 4096, mode: str = "depth_difference", clip: float = 0.5) -> Tensor:
+    """(N, F) float32 features of a stage for every frame, frames computed chunk by chunk.
+
+    The features are indexed by the objective's frames of `state` (N, ...) with `bones`
+    (N, n_bones); `depth` holds the N frames (full images or compact crops).
+    """
+    N = state.shape[0]
+    out = torch.empty(N, len(spec), dtype=torch.float32)
+    for s in range(0, N, chunk):
+        e = min(N, s + chunk)
+        R, p = objective.frames(state[s:e], bones[s:e])
+        out[s:e] = compute_features(spec, R, p, source_select(depth, torch.arange(s, e)), camera, mode=mode,
+                                    clip=clip)
     return out

@@ -269,3 +269,93 @@ class PoseImageLogger(Callback):
 
     def on_test_end(self, trainer: Any, module: Any, metrics: Dict[str, Any]) -> None:
         self._log(trainer, module, "test", "test/poses")
+
+
+class Backfit(Callback):
+    """Back-fitting: once every stage is fitted, fine-tune all stages' leaf values together.
+
+    At the end of fit (before `ModelCheckpoint` writes the final model) it calls the
+    module's `backfit` (`model.backfit`: every stage's leaves on the final joint loss of the
+    training frames, routing held fixed, the epoch with the lowest validation error kept),
+    shows a tqdm bar over the epochs, logs every epoch's scalars (`backfit/train_loss`,
+    `backfit/train_error_cm`, `backfit/val_loss`, `backfit/val_error_cm_fixed`,
+    `backfit/val_error_cm`) at the steps after the last stage's, and then rewrites
+    `last.ckpt` with the back-fitted model and `done` in its own state, so a resumed run does
+    not back-fit twice. A run killed while back-fitting keeps the last stage's checkpoint
+    and redoes the back-fit from it on resume: the same bytes (the back-fit is
+    deterministic from that checkpoint). Resuming a finished run with this callback enabled
+    back-fits it then. Off by default (conf/trainer/default.yaml: `enabled: false`).
+
+    Args:
+        epochs, lr, batch_size, patience: `model.backfit.BackfitConfig` (None: its default).
+        disable: the bar's tqdm `disable` (None: only on a terminal).
+    """
+
+    def __init__(self, epochs: Optional[int] = None, lr: Optional[float] = None, batch_size: Optional[int] = None,
+                 patience: Optional[int] = None, disable: Optional[bool] = None) -> None:
+        from ..model.backfit import BackfitConfig
+
+        given = {"epochs": epochs, "lr": lr, "batch_size": batch_size, "patience": patience}
+        self.config = BackfitConfig(**{k: v for k, v in given.items() if v is not None})
+        self.disable = disable
+        self.done = False
+        self.summary: Optional[Dict[str, Any]] = None
+
+    def _log_epoch(self, trainer: Any, base: int, logs: Dict[str, Any]) -> None:
+        if trainer.logger is None:
+            return
+        scalars = {f"backfit/{k}": v for k, v in logs.items() if k not in ("epoch", "seconds")}
+        # after the stages' steps: a resume purges steps after its checkpoint, these included
+        trainer.logger.log_metrics(scalars, step=base + 1 + int(logs["epoch"]))
+
+    def on_fit_end(self, trainer: Any, module: Any) -> None:
+        base = int(trainer.global_step)
+        if self.done:
+            # a resume of a back-fitted run: its curve was purged with the steps after the checkpoint
+            for logs in (self.summary or {}).get("curve", []):
+                self._log_epoch(trainer, base, logs)
+            return
+        if not hasattr(module, "backfit"):
+            raise TypeError(f"Backfit needs a module with backfit(cfg, on_epoch); {type(module).__name__} has none")
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=self.config.epochs, desc="back-fitting", unit="epoch", leave=True, disable=self.disable,
+                   dynamic_ncols=True)
+
+        def on_epoch(logs: Dict[str, Any]) -> None:
+            self._log_epoch(trainer, base, logs)
+            log.info("back-fitting epoch %d/%d: %s", logs["epoch"], self.config.epochs,
+                     ", ".join(f"{k}={v:.4g}" for k, v in logs.items() if k != "epoch"))
+            if logs["epoch"]:
+                post = {k: f"{logs[k]:.3g}" for k in ("train_error_cm", "val_error_cm") if k in logs}
+                bar.set_postfix(post, refresh=False)
+                bar.update(1)
+
+        # the model's leaves change from here on: no checkpoint of a half-done back-fit
+        trainer.between_stages = False
+        try:
+            summary = module.backfit(self.config, on_epoch=on_epoch)
+        finally:
+            bar.close()
+        from ..io.checkpoint import plain_data
+
+        self.summary = plain_data(summary)
+        self.done = True
+        trainer.between_stages = True
+        log.info("back-fitting: kept epoch %d of %d; train %.3f -> %.3f cm (routing fixed), val %s cm, %.1f s",
+                 summary["best_epoch"], summary["epochs_run"], summary["train_error_cm_before"],
+                 summary["train_error_cm_after"],
+                 f"{summary['val_error_cm_before']:.3f} -> {summary['val_error_cm_after']:.3f}"
+                 if "val_error_cm_before" in summary else "-", summary["seconds"])
+        ck = trainer.checkpoint_callback
+        if ck is not None:
+            ck.last_model_path = ck.last_path(trainer)
+            trainer.save_checkpoint(ck.last_model_path)
+
+    def state_dict(self) -> Dict[str, Any]:
+        return {"done": bool(self.done), "summary": self.summary}
+
+    def load_state_dict(self, state: Dict[str, Any]) -> None:
+        self.done = bool(state.get("done", False))
+        self.summary = state.get("summary")
+

@@ -115,6 +115,18 @@ class CascadeModule:
         self.fitter.groups = keep
         return len(groups) - len(keep)
 
+    def backfit(self, cfg: Any, on_epoch: Optional[Callable[[Dict[str, Any]], None]] = None) -> Dict[str, Any]:
+        """Back-fit every stage's leaves once the cascade is fitted (`CascadeFitter.backfit`).
+
+        Args:
+            cfg: a `model.backfit.BackfitConfig`.
+            on_epoch: called with each epoch's logs.
+
+        Returns:
+            the back-fit's summary (`model.backfit.backfit`).
+        """
+        return self.fitter.backfit(cfg, on_epoch=on_epoch)
+
     # ------------------------------------------------------------------- state
     def state_dict(self) -> Dict[str, Any]:
         return {"fitter": self.fitter.state_dict(), "groups": list(self.fitter.groups)}

@@ -242,6 +242,13 @@ def _fit_and_test(cfg: DictConfig, ckpt_path: Optional[Path], out_dir: Path, t_s
         "hparams": {**module.hparams(), "seed": int(cfg.seed), "data": str(cfg.data.get("name", "")),
                     "data.max_frames": cfg.data.get("max_frames")},
     })
+    from .callbacks import Backfit
+
+    bf = next((c for c in trainer.callbacks if isinstance(c, Backfit)), None)
+    if bf is not None and bf.summary is not None:
+        # apart from train_time_s (the stages): the back-fit ran after them, maybe in another process
+        result["backfit"] = bf.summary
+        result["backfit_time_s"] = float(bf.summary["seconds"]) + float(bf.summary.get("routing_seconds", 0.0))
     ckcb = trainer.checkpoint_callback
     files = {"run_dir": str(out_dir), "metrics": str(out_dir / "metrics.json"),
              "model": str(ckcb.final_model_path) if ckcb and ckcb.final_model_path else None,

@@ -38,6 +38,22 @@ callbacks:
     monitor: val_group_error_cm
     patience: 2
     min_delta: 0.0
+  # Back-fitting (off by default): after the last stage, fine-tune every stage's leaf values
+  # jointly on the final joint loss of the training frames, each frame's routing through the
+  # trees held where the fitted cascade sends it (cascade_torch/model/backfit.py). Adam on
+  # minibatches; every epoch is judged on the validation frames with the features recomputed,
+  # and the best epoch (the fitted cascade, epoch 0, included) is kept. Forest and soft-tree
+  # learners only. A finished run gets it afterwards by resume=true with enabled=true.
+  backfit:
+    enabled: false
+    _target_: cascade_torch.training.callbacks.Backfit
+    # passes over the training frames (0: the model stays as fitted)
+    epochs: 10
+    # Adam's step on the leaf values in the DOF's units (radians, metres), before beta / n_trees
+    lr: 1.0e-3
+    batch_size: 256
+    # epochs without a lower validation error before stopping
+    patience: 3
 
 logger:
   _target_: cascade_torch.training.loggers.TensorBoardLogger

@@ -14,7 +14,7 @@ import torch
 
 from cascade_torch.io.atomic import atomic_write_bytes
 from cascade_torch.io.checkpoint import CHECKPOINT_FORMAT, CheckpointError, load_checkpoint
-from cascade_torch.training.callbacks import Callback, EarlyStopping, ModelCheckpoint, ProgressBar
+from cascade_torch.training.callbacks import Backfit, Callback, EarlyStopping, ModelCheckpoint, ProgressBar
 from cascade_torch.training.loggers import TensorBoardLogger, flatten_logs
 from cascade_torch.training.trainer import Trainer
 
@@ -349,3 +349,99 @@ def test_atomic_write_replaces_whole_file(tmp_path):
     atomic_write_bytes(p, b"new-content")
     assert p.read_bytes() == b"new-content"
     assert [q.name for q in tmp_path.iterdir()] == ["f.bin"]
+
+
+# ------------------------------------------------------------------------ back-fitting
+class Backfitting(FakeModule):
+    """A fake module with `backfit`: every epoch scales all its steps down a little."""
+
+    def __init__(self, plan: List[str], fail: bool = False) -> None:
+        super().__init__(plan)
+        self.backfits = 0
+        self.fail = fail
+
+    def backfit(self, cfg, on_epoch=None):
+        self.backfits += 1
+        curve = []
+        for epoch in range(cfg.epochs + 1):
+            if epoch:
+                self.steps = [w * 0.9 for w in self.steps]
+            if self.fail and epoch == 1:
+                raise KeyboardInterrupt  # killed in the middle of the back-fit
+            logs = {"epoch": epoch, "train_loss": float(sum(w.abs().sum() for w in self.steps)), "seconds": 0.0}
+            curve.append(logs)
+            if on_epoch is not None:
+                on_epoch(dict(logs))
+        return {"epochs_run": cfg.epochs, "best_epoch": cfg.epochs, "curve": curve,
+                "train_loss_before": curve[0]["train_loss"], "train_loss_after": curve[-1]["train_loss"],
+                "train_error_cm_before": 1.0, "train_error_cm_after": 0.5, "seconds": 0.0}
+
+
+def _backfit_fit(root: Path, module: FakeModule, ckpt_path=None, logger=None) -> Trainer:
+    tr = Trainer(callbacks=[Backfit(epochs=2, disable=True)], logger=logger, default_root_dir=root,
+                 enable_progress_bar=False)
+    tr.fit(module, FakeData(), ckpt_path=ckpt_path)
+    return tr
+
+
+def test_backfit_runs_once_after_the_last_stage_and_its_checkpoint_says_so(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    plain = tmp_path / "plain"
+    _fit(plain)
+    module = Backfitting(PLAN)
+    logger = TensorBoardLogger(tmp_path / "bf")
+    _backfit_fit(tmp_path / "bf", module, logger=logger)
+    logger.finalize()
+    assert module.backfits == 1
+    # the final model is the back-fitted one, and so is the checkpoint's module state
+    assert (tmp_path / "bf" / "model.safetensors").read_bytes() != (plain / "model.safetensors").read_bytes()
+    ck = load_checkpoint(tmp_path / "bf" / "checkpoints" / "last.ckpt")
+    assert ck["callbacks"]["Backfit"]["done"] is True
+    assert all(torch.equal(a, b) for a, b in zip(ck["module"]["steps"], module.steps))
+    acc = EventAccumulator(str(tmp_path / "bf" / "tensorboard"), size_guidance={"scalars": 0})
+    acc.Reload()
+    # epochs 0..2 after the 5 stages' steps 1..5
+    assert [e.step for e in acc.Scalars("backfit/train_loss")] == [6, 7, 8]
+
+    # a resumed finished run does not back-fit again and writes the same model
+    (tmp_path / "bf" / "model.safetensors").rename(tmp_path / "first.safetensors")
+    again = Backfitting(PLAN)
+    logger = TensorBoardLogger(tmp_path / "bf")
+    _backfit_fit(tmp_path / "bf", again, ckpt_path=tmp_path / "bf" / "checkpoints" / "last.ckpt", logger=logger)
+    logger.finalize()
+    assert again.backfits == 0
+    assert (tmp_path / "bf" / "model.safetensors").read_bytes() == (tmp_path / "first.safetensors").read_bytes()
+    # the resume purged the steps after its checkpoint; the stored curve is logged again, once
+    acc = EventAccumulator(str(tmp_path / "bf" / "tensorboard"), size_guidance={"scalars": 0})
+    acc.Reload()
+    assert [e.step for e in acc.Scalars("backfit/train_loss")] == [6, 7, 8]
+
+
+def test_a_run_killed_while_backfitting_resumes_to_the_same_bytes(tmp_path):
+    _backfit_fit(tmp_path / "full", Backfitting(PLAN))
+    with pytest.raises(KeyboardInterrupt):
+        _backfit_fit(tmp_path / "part", Backfitting(PLAN, fail=True))
+    ck = load_checkpoint(tmp_path / "part" / "checkpoints" / "last.ckpt")
+    assert ck["stages_done"] == 5 and ck["callbacks"]["Backfit"]["done"] is False
+    assert not (tmp_path / "part" / "model.safetensors").exists()
+    module = Backfitting(PLAN)
+    _backfit_fit(tmp_path / "part", module, ckpt_path=tmp_path / "part" / "checkpoints" / "last.ckpt")
+    assert module.backfits == 1
+    assert ((tmp_path / "part" / "model.safetensors").read_bytes()
+            == (tmp_path / "full" / "model.safetensors").read_bytes())
+
+
+def test_backfit_is_off_in_the_default_config():
+    from omegaconf import OmegaConf
+
+    from cascade_torch.config.defaults import composed_defaults
+    from cascade_torch.training.train import build_callbacks
+
+    cfg = composed_defaults("train")
+    cfg.paths.output_dir = "/tmp/unused"
+    OmegaConf.resolve(cfg.trainer.callbacks)
+    assert cfg.trainer.callbacks.backfit.enabled is False
+    assert not any(isinstance(c, Backfit) for c in build_callbacks(cfg))
+    cfg.trainer.callbacks.backfit.enabled = True
+    assert sum(isinstance(c, Backfit) for c in build_callbacks(cfg)) == 1
