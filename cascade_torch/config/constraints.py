@@ -390,6 +390,7 @@ BACKFIT: Dict[str, Constraint] = {
     "lr": (POSITIVE,),
     "batch_size": (Int(1),),
     "patience": (Int(1),),
+    "reroute_every": (Int(0),),
 }
 """`trainer.callbacks.backfit` (conf/trainer/default.yaml) / `model.backfit.BackfitConfig`."""
 

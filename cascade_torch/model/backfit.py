@@ -28,6 +28,8 @@ therefore also judged honestly on the validation frames by running the stages ag
 the new leaves (features recomputed from the new poses, `replay`), and the epoch with the
 lowest such validation error is kept - the cascade as fitted (epoch 0) included, so
 back-fitting never makes the validation error worse. The test split is never looked at.
+`reroute_every = k > 0` lifts the approximation every k epochs: the training frames are
+routed again through the stages with the current leaves, features recomputed.
 
 Routing of the training frames comes from `replay` of the stages on the training frames
 from their initial poses, the path the model itself takes on them: for
@@ -84,12 +86,17 @@ class BackfitConfig:
             translation), before the stage's `beta / T` scaling.
         batch_size: training frames per Adam step.
         patience: epochs without a lower replayed validation error before stopping.
+        reroute_every: 0 holds every frame's routing where the fitted cascade sends it
+            throughout (the issue's approximation); k > 0 routes the frames again through
+            the stages with the current leaves (features recomputed) before every k-th
+            epoch after the first, so the fit follows the poses the model now produces.
     """
 
     epochs: int = _default("epochs")
     lr: float = _default("lr")
     batch_size: int = _default("batch_size")
     patience: int = _default("patience")
+    reroute_every: int = _default("reroute_every")
 
     def __post_init__(self) -> None:
         self.validate()
@@ -219,6 +226,7 @@ def _evaluate(objective: Objective, stages: Sequence[nn.Module], values: Sequenc
 
 def backfit(objective: Objective, stages: Sequence[nn.Module], train: Routing, cfg: BackfitConfig, seed: int,
             validate: Optional[Callable[[], float]] = None, val: Optional[Routing] = None,
+            reroute: Optional[Callable[[], Tuple[Routing, Optional[Routing]]]] = None,
             on_epoch: Optional[Callable[[Dict[str, Any]], None]] = None) -> Dict[str, Any]:
     """Fine-tune every stage's leaf values on the final joint loss of the training frames; in place.
 
@@ -236,6 +244,8 @@ def backfit(objective: Objective, stages: Sequence[nn.Module], train: Routing, c
         val: the validation frames' `Routing`, for their loss with the routing held
             fixed (`val_loss`, `val_error_cm_fixed`: how far the approximation is off
             from `val_error_cm`); None: not computed.
+        reroute: the training and validation frames' routing through the stages as they
+            are now (`cfg.reroute_every > 0`; called with the current leaves in the stages).
         on_epoch: called with each epoch's logs (epoch 0 = the cascade as fitted).
 
     Returns:
@@ -272,8 +282,12 @@ def backfit(objective: Objective, stages: Sequence[nn.Module], train: Routing, c
         best_epoch, best_val = 0, curve[0].get("val_error_cm", math.inf)
         best = [v.clone() for v in start]
         wait = 0
+        every = int(cfg.reroute_every)
         for epoch in range(1, int(cfg.epochs) + 1):
             t0 = time.perf_counter()
+            if every and reroute is not None and epoch > 1 and (epoch - 1) % every == 0:
+                _write(stages, params)
+                train, val = reroute()
             perm = torch.randperm(N, generator=gen)
             for s in range(0, N, int(cfg.batch_size)):
                 rows = perm[s: s + int(cfg.batch_size)]

@@ -1106,8 +1106,14 @@ class CascadeFitter:
                     state, _ = replay(obj, stages, v.state0, v.frames, self.camera)
                 J = obj.joints(state, v.frames.bones)
                 return exact_mean((J.double() - v.gt.double()).norm(dim=-1)) * 100.0
+        def reroute() -> Tuple[Any, Any]:
+            with single_thread():
+                return (route(obj, stages, tr.state0, tr.frames, self.camera, tr.gt),
+                        None if v is None else route(obj, stages, v.state0, v.frames, self.camera, v.gt))
+
         seed = derived_seed(self.cfg.seed, self.n_stages, "backfit")
-        out = backfit(obj, stages, routing, cfg, seed, validate=validate, val=val, on_epoch=on_epoch)
+        out = backfit(obj, stages, routing, cfg, seed, validate=validate, val=val, reroute=reroute,
+                      on_epoch=on_epoch)
         out["routing_seconds"] = routing_seconds
         return out
 

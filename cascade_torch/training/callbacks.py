@@ -287,15 +287,17 @@ class Backfit(Callback):
     back-fits it then. Off by default (conf/trainer/default.yaml: `enabled: false`).
 
     Args:
-        epochs, lr, batch_size, patience: `model.backfit.BackfitConfig` (None: its default).
+        epochs, lr, batch_size, patience, reroute_every: `model.backfit.BackfitConfig` (None: its default).
         disable: the bar's tqdm `disable` (None: only on a terminal).
     """
 
     def __init__(self, epochs: Optional[int] = None, lr: Optional[float] = None, batch_size: Optional[int] = None,
-                 patience: Optional[int] = None, disable: Optional[bool] = None) -> None:
+                 patience: Optional[int] = None, reroute_every: Optional[int] = None,
+                 disable: Optional[bool] = None) -> None:
         from ..model.backfit import BackfitConfig
 
-        given = {"epochs": epochs, "lr": lr, "batch_size": batch_size, "patience": patience}
+        given = {"epochs": epochs, "lr": lr, "batch_size": batch_size, "patience": patience,
+                 "reroute_every": reroute_every}
         self.config = BackfitConfig(**{k: v for k, v in given.items() if v is not None})
         self.disable = disable
         self.done = False

@@ -11,7 +11,7 @@ trainer state and every callback's `state_dict` go into one file written
 atomically). `validate` and `test` evaluate a fitted module on the datamodule's
 splits. Callbacks (`Callback`) hook into the loop the way Lightning's do; the
 built-in ones are `ModelCheckpoint`, `ProgressBar` (tqdm), `EarlyStopping` (of a
-stage group) and `PoseImageLogger`; `TensorBoardLogger` writes scalars, images,
+stage group), `PoseImageLogger` and `Backfit` (all stages' leaves once more, after the last); `TensorBoardLogger` writes scalars, images,
 text and the HParams-plugin summary through `torch.utils.tensorboard`.
 
 The module contract (what `CascadeModule` in `module.py` implements; callbacks are in
@@ -19,7 +19,8 @@ The module contract (what `CascadeModule` in `module.py` implements; callbacks a
 `setup(datamodule, stage)`, `n_stages`, `stages_done`, `done`, `next_stage_info()`
 -> {"stage", "group"}, `training_stage()` -> logs, `skip_group(group)`,
 `evaluate(dataset)` -> metrics, `state_dict()`, `load_state_dict()`,
-`save_model(path)`, `hparams()` -> flat dict.
+`save_model(path)`, `hparams()` -> flat dict; `backfit(cfg, on_epoch)` -> summary for the
+`Backfit` callback.
 """
 
 from __future__ import annotations

@@ -54,6 +54,10 @@ callbacks:
     batch_size: 256
     # epochs without a lower validation error before stopping
     patience: 3
+    # 0: every frame's routing through the trees stays where the fitted cascade sends it
+    # (the approximation: earlier stages' new leaves would move later stages' probes);
+    # k: route the frames again with the current leaves (features recomputed) every k epochs
+    reroute_every: 0
 
 logger:
   _target_: cascade_torch.training.loggers.TensorBoardLogger

@@ -134,6 +134,19 @@ def test_same_bytes_at_one_and_two_threads(fitted, tmp_path):
     assert files[0] == files[1]
 
 
+def test_rerouting_follows_the_new_poses(fitted):
+    fitter = _fresh(fitted)
+    fixed = fitter.backfit(BackfitConfig(**SMALL))
+    fitter = _fresh(fitted)
+    out = fitter.backfit(BackfitConfig(**{**SMALL, "reroute_every": 1}))
+    a, b = fixed["curve"], out["curve"]
+    # the same first epoch; from the second on, the routing of the new poses (on which the
+    # training frames' loss is far higher than with the routing held: in-sample trees fit
+    # the frames they were grown on closely only along the path the fit took)
+    assert a[1]["train_loss"] == b[1]["train_loss"] and a[2]["train_loss"] != b[2]["train_loss"]
+    assert out["val_error_cm_after"] <= out["val_error_cm_before"]
+
+
 def test_zero_epochs_leave_the_model_bytes_unchanged(fitted, tmp_path):
     fitter = _fresh(fitted)
     original = _bytes(fitter.model, tmp_path / "a.safetensors")
