@@ -61,6 +61,45 @@ def _fmt(v: float, step: float = 1.0) -> str:
     return f"{v:.{decimals}f}"
 
 
+def _draw_ylabel(img: np.ndarray, ylabel: str, top: int, ph: int) -> None:
+    """A vertical y-axis label at the left edge, centred on the plot's height `ph`."""
+    # OpenCV draws text horizontally only: draw it on a strip and rotate the strip.
+    (tw, th), _ = cv2.getTextSize(ylabel, _FONT, 0.5, 1)
+    strip = np.full((th + 10, tw + 10, 3), 255, np.uint8)
+    cv2.putText(strip, ylabel, (5, th + 3), _FONT, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    strip = cv2.rotate(strip, cv2.ROTATE_90_COUNTERCLOCKWISE)
+    sy = max(0, top + (ph - strip.shape[0]) // 2)
+    img[sy:sy + strip.shape[0], 8:8 + strip.shape[1]] = strip[: img.shape[0] - sy]
+
+
+def _draw_legend(img: np.ndarray, entries: Sequence[Tuple[str, int, str]], left: int, top: int, pw: int,
+                 right_side: bool = False) -> None:
+    """A boxed legend in a top corner of the plot area.
+
+    Args:
+        entries: (label, palette index, swatch): swatch "line", "box" or "dashed".
+        left, top, pw: the plot area's left and top edges and width (pixels).
+    """
+    if not entries:
+        return
+    widths = [cv2.getTextSize(lab, _FONT, 0.45, 1)[0][0] for lab, _, _ in entries]
+    lw, lh = max(widths) + 50, 20 * len(entries) + 10
+    lx, ly = (left + pw - lw - 10 if right_side else left + 10), top + 10
+    cv2.rectangle(img, (lx, ly), (lx + lw, ly + lh), (255, 255, 255), -1)
+    cv2.rectangle(img, (lx, ly), (lx + lw, ly + lh), (160, 160, 160), 1)
+    for i, (label, k, swatch) in enumerate(entries):
+        yy = ly + 18 + 20 * i
+        colour = _PALETTE[k % len(_PALETTE)]
+        if swatch == "dashed":
+            for x in (lx + 8, lx + 24):
+                cv2.line(img, (x, yy - 4), (x + 9, yy - 4), colour, 2, cv2.LINE_AA)
+        elif swatch == "box":
+            cv2.rectangle(img, (lx + 8, yy - 10), (lx + 34, yy), colour, -1)
+        else:
+            cv2.line(img, (lx + 8, yy - 4), (lx + 34, yy - 4), colour, 2, cv2.LINE_AA)
+        cv2.putText(img, label, (lx + 40, yy), _FONT, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+
+
 def draw_curves(
     curves: Sequence[Curve],
     title: str,
@@ -132,13 +171,7 @@ def draw_curves(
         cv2.putText(img, note, (left, 42), _FONT, 0.42, (90, 90, 90), 1, cv2.LINE_AA)
     (tw, _), _ = cv2.getTextSize(xlabel, _FONT, 0.5, 1)
     cv2.putText(img, xlabel, (left + (pw - tw) // 2, h - 18), _FONT, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-    # Vertical y label: draw horizontally on a strip and rotate it.
-    (tw, th), _ = cv2.getTextSize(ylabel, _FONT, 0.5, 1)
-    strip = np.full((th + 10, tw + 10, 3), 255, np.uint8)
-    cv2.putText(strip, ylabel, (5, th + 3), _FONT, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-    strip = cv2.rotate(strip, cv2.ROTATE_90_COUNTERCLOCKWISE)
-    sy = max(0, top + (ph - strip.shape[0]) // 2)
-    img[sy:sy + strip.shape[0], 8:8 + strip.shape[1]] = strip[: h - sy]
+    _draw_ylabel(img, ylabel, top, ph)
 
     # Curves, clipped to the plot area.
     plot = img[top:top + ph + 1, left:left + pw + 1].copy()
@@ -162,18 +195,8 @@ def draw_curves(
     cv2.rectangle(img, (left, top), (left + pw, top + ph), (0, 0, 0), 1)
 
     # Legend in the top-left corner of the plot.
-    if curves:
-        widths = [cv2.getTextSize(lab, _FONT, 0.45, 1)[0][0] for lab, _, _ in curves]
-        lw, lh = max(widths) + 50, 20 * len(curves) + 10
-        lx = left + pw - lw - 10 if legend == "top-right" else left + 10
-        ly = top + 10
-        cv2.rectangle(img, (lx, ly), (lx + lw, ly + lh), (255, 255, 255), -1)
-        cv2.rectangle(img, (lx, ly), (lx + lw, ly + lh), (160, 160, 160), 1)
-        for i, (label, _, _) in enumerate(curves):
-            yy = ly + 18 + 20 * i
-            colour = _PALETTE[i % len(_PALETTE)]
-            cv2.line(img, (lx + 8, yy - 4), (lx + 34, yy - 4), colour, 2, cv2.LINE_AA)
-            cv2.putText(img, label, (lx + 40, yy), _FONT, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    _draw_legend(img, [(lab, i, "line") for i, (lab, _, _) in enumerate(curves)], left, top, pw,
+                 right_side=legend == "top-right")
     return img
 
 
@@ -235,12 +258,7 @@ def draw_bars(
         cv2.putText(img, label, (left - tw - 8, py(t) + 5), _FONT, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
         t += step
     cv2.putText(img, title, (left, 30), _FONT, 0.65, (0, 0, 0), 1, cv2.LINE_AA)
-    (tw, th), _ = cv2.getTextSize(ylabel, _FONT, 0.5, 1)
-    strip = np.full((th + 10, tw + 10, 3), 255, np.uint8)
-    cv2.putText(strip, ylabel, (5, th + 3), _FONT, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-    strip = cv2.rotate(strip, cv2.ROTATE_90_COUNTERCLOCKWISE)
-    sy = max(0, top + (ph - strip.shape[0]) // 2)
-    img[sy:sy + strip.shape[0], 8:8 + strip.shape[1]] = strip[: h - sy]
+    _draw_ylabel(img, ylabel, top, ph)
     n, k = max(len(groups), 1), max(len(series), 1)
     gw = pw / n
     bw = max(1, int(gw * 0.8 / k))
@@ -263,22 +281,8 @@ def draw_bars(
         for x in range(left, left + pw, 16):
             cv2.line(img, (x, py(y)), (min(x + 9, left + pw), py(y)), colour, 2, cv2.LINE_AA)
     cv2.rectangle(img, (left, top), (left + pw, top + ph), (0, 0, 0), 1)
-    entries = [(lab, s, False) for s, (lab, _) in enumerate(series)] + [(lab, s, True) for s, _, lab in hlines]
-    if entries:
-        widths = [cv2.getTextSize(lab, _FONT, 0.45, 1)[0][0] for lab, _, _ in entries]
-        lw, lh = max(widths) + 50, 20 * len(entries) + 10
-        lx, ly = left + 10, top + 10
-        cv2.rectangle(img, (lx, ly), (lx + lw, ly + lh), (255, 255, 255), -1)
-        cv2.rectangle(img, (lx, ly), (lx + lw, ly + lh), (160, 160, 160), 1)
-        for i, (label, s, dashed) in enumerate(entries):
-            yy = ly + 18 + 20 * i
-            colour = _PALETTE[s % len(_PALETTE)]
-            if dashed:
-                for x in (lx + 8, lx + 24):
-                    cv2.line(img, (x, yy - 4), (x + 9, yy - 4), colour, 2, cv2.LINE_AA)
-            else:
-                cv2.rectangle(img, (lx + 8, yy - 10), (lx + 34, yy), colour, -1)
-            cv2.putText(img, label, (lx + 40, yy), _FONT, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    _draw_legend(img, [(lab, s, "box") for s, (lab, _) in enumerate(series)]
+                 + [(lab, s, "dashed") for s, _, lab in hlines], left, top, pw)
     return img
 
 
