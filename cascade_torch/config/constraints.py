@@ -441,6 +441,8 @@ TRAIN: Dict[str, Constraint] = {
     "trainer.callbacks.early_stopping.min_delta": (NON_NEGATIVE,),
     **{f"trainer.callbacks.backfit.{k}": v for k, v in BACKFIT.items()},
     "model.eval_batch_size": (Int(1),),
+    "model.depth_store": (Options(("file", "memory")),),
+    "model.spill_dir": (Text("a folder for the temporary depth file"), None),
 }
 """Top-level and trainer keys of `train`."""
 

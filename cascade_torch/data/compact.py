@@ -5,17 +5,25 @@ in memory as full images. `CompactDepth` keeps each frame as the dense uint16
 millimetre crop of its foreground bounding box (about 40 KB a frame at 2-3 m, from
 `data.dataset.DepthDataset.foreground_crops`) and reads probes straight from there,
 bit-identical to decoding the images first.
-`DepthSource` is either form, full images `(B, H, W)` or a `CompactDepth`.
+`SpilledDepth` keeps the same crops in an unlinked temporary file instead and reads
+the crops of a chunk of frames when they are probed: the training frames of a paper-size
+run (159 K frames, about 45 KB each) would otherwise hold 7 GB of memory for the whole fit.
+`DepthSource` is any of the three forms: full images `(B, H, W)`, a `CompactDepth` or a
+`SpilledDepth`.
 """
 
-from typing import Any, Optional, Tuple, Union
+import os
+import tempfile
+from typing import IO, Any, Optional, Tuple, Union
+
+import numpy as np
 
 import torch
 from torch import Tensor
 
 from .. import BACKGROUND
 
-__all__ = ["CompactDepth", "DepthSource", "source_len", "source_select"]
+__all__ = ["CompactDepth", "DepthSource", "SpilledDepth", "source_len", "source_select"]
 
 
 class CompactDepth:
@@ -72,6 +80,10 @@ class CompactDepth:
         """The sub-batch `rows` (indices into this source's batch dimension)."""
         return CompactDepth(self.flat, self.offsets, self.bboxes, self.height, self.width,
                             self.indices[torch.as_tensor(rows).long()], self.scale, self.background_value)
+
+    def loaded(self) -> "CompactDepth":
+        """The frames in memory: this source itself (`SpilledDepth.loaded` reads them)."""
+        return self
 
     def read(self, u: Tensor, v: Tensor, inside: Tensor) -> Tensor:
         """Depth at pixels `(u, v)`: (B, P) long each; returns (B, P) float32 metres."""
@@ -179,7 +191,169 @@ class CompactDepth:
                             torch.tensor(boxes, dtype=torch.long), H, W, scale=scale)
 
 
-DepthSource = Union[Tensor, CompactDepth]
+class SpilledDepth:
+    """Foreground crops like `CompactDepth`'s, kept in a temporary file and read per chunk.
+
+    The crops of every stored frame lie back to back in one unlinked file (native uint16,
+    the `flat` of a `CompactDepth`), so they take disk (and, while memory is free, the
+    kernel's page cache) instead of the process's memory, and nothing is left behind
+    when the process ends, however it ends. `select` is a view, like `CompactDepth.select`;
+    reading depth (`read`, `read_points`, `images`) first reads the crops of the view's
+    frames into a `CompactDepth` (`loaded`), so a caller bounds the memory by probing a
+    chunk of frames at a time, as `model.features.compute_features` does. The pixels read
+    are the same bits as the in-memory crops'.
+
+    Args:
+        file: the open binary file holding the crops (shared by every view).
+        offsets: (N,) int64 element offset of each stored frame's crop in the file.
+        bboxes: (N, 4) int (x0, y0, w, h) per stored frame.
+        height, width: full image size.
+        indices: (B,) long stored-frame index of each batch row; all if None.
+        scale: metres per stored unit.
+        background_value: stored value meaning "no foreground".
+    """
+
+    def __init__(self, file: IO[bytes], offsets: Tensor, bboxes: Tensor, height: int, width: int,
+                 indices: Optional[Tensor] = None, scale: float = 0.001, background_value: int = 0) -> None:
+        if bboxes.dim() != 2 or bboxes.shape[1] != 4 or offsets.shape != bboxes.shape[:1]:
+            raise ValueError(f"bboxes must be (N, 4) and offsets (N,), got {tuple(bboxes.shape)} and "
+                             f"{tuple(offsets.shape)}")
+        self.file = file
+        self.offsets = offsets.long()
+        self.bboxes = bboxes.long()
+        self.height, self.width = int(height), int(width)
+        self.indices = torch.arange(bboxes.shape[0]) if indices is None else torch.as_tensor(indices).long()
+        self.scale = float(scale)
+        self.background_value = int(background_value)
+
+    def __len__(self) -> int:
+        return int(self.indices.shape[0])
+
+    @property
+    def shape(self) -> Tuple[int, int, int]:
+        return (len(self), self.height, self.width)
+
+    def select(self, rows: Tensor) -> "SpilledDepth":
+        """The sub-batch `rows` (indices into this source's batch dimension), read nothing yet."""
+        return SpilledDepth(self.file, self.offsets, self.bboxes, self.height, self.width,
+                            self.indices[torch.as_tensor(rows).long()], self.scale, self.background_value)
+
+    def loaded(self) -> CompactDepth:
+        """The crops of this view's frames read into memory: a `CompactDepth` of B frames.
+
+        Frames whose crops follow each other in the file (a chunk of consecutive rows) are
+        read with one system call per run of them.
+        """
+        idx = self.indices
+        bb = self.bboxes[idx]
+        sizes = bb[:, 2] * bb[:, 3]  # (B,) elements of each crop
+        offs = torch.cumsum(sizes, 0) - sizes  # (B,) where each lands in the chunk
+        flat = np.empty(int(sizes.sum()), dtype=np.uint16)
+        start = self.offsets[idx]
+        if idx.numel():
+            # runs of frames stored back to back: one read each
+            brk = torch.nonzero(start[1:] != start[:-1] + sizes[:-1]).flatten() + 1
+            bounds = [0] + brk.tolist() + [idx.numel()]
+            fd = self.file.fileno()
+            for a, b in zip(bounds[:-1], bounds[1:]):
+                lo, hi = int(offs[a]), int(offs[b - 1] + sizes[b - 1])
+                _pread_into(fd, flat[lo:hi], int(start[a]) * 2)
+        return CompactDepth(torch.from_numpy(flat), offs, bb, self.height, self.width, scale=self.scale,
+                            background_value=self.background_value)
+
+    def read(self, u: Tensor, v: Tensor, inside: Tensor) -> Tensor:
+        """`CompactDepth.read` of this view's frames (read from the file first)."""
+        return self.loaded().read(u, v, inside)
+
+    def read_points(self, X: Tensor, intrinsics: Tensor) -> Tensor:
+        """`CompactDepth.read_points` of this view's frames (read from the file first)."""
+        return self.loaded().read_points(X, intrinsics)
+
+    def images(self, rows: Optional[Tensor] = None) -> Tensor:
+        """Decompress into full images (tests and previews only): (B, H, W) float32."""
+        return (self if rows is None else self.select(rows)).loaded().images()
+
+    @staticmethod
+    def _writer(directory: Optional[str]) -> IO[bytes]:
+        # an unlinked file: the kernel removes it when the last descriptor closes, also
+        # when the process is killed
+        return tempfile.TemporaryFile(prefix="cascade_torch-crops-", dir=directory)
+
+    @staticmethod
+    def from_dataset(ds: Any, rows: Optional[Any] = None, chunk: int = 512,
+                     directory: Optional[str] = None) -> "SpilledDepth":
+        """`CompactDepth.from_dataset`'s crops, written to a temporary file chunk by chunk.
+
+        Only `chunk` frames are decoded at a time (the decoder's temporaries are about
+        300 KB a frame), so neither the crops nor the decoding hold the split in memory.
+
+        Args:
+            ds: a `DepthDataset` (see `DepthDataset.foreground_crops`).
+            rows: positions in the split to take (all if None), in order.
+            chunk: frames decoded per pass.
+            directory: where the temporary file goes (None: the system's temporary folder).
+        """
+        sel = np.arange(len(ds), dtype=np.int64) if rows is None else np.asarray(
+            rows.cpu().numpy() if isinstance(rows, Tensor) else rows, dtype=np.int64).reshape(-1)
+        f = SpilledDepth._writer(directory)
+        offsets, boxes, pos = [], [], 0
+        for a in range(0, sel.shape[0], chunk):
+            flat, off, box = ds.foreground_crops(sel[a: a + chunk], chunk)
+            f.write(memoryview(np.ascontiguousarray(flat, dtype=np.uint16)))
+            offsets.append(off + pos)
+            boxes.append(box)
+            pos += int(flat.shape[0])
+        f.flush()
+        off_all = np.concatenate(offsets) if offsets else np.zeros(0, dtype=np.int64)
+        box_all = np.concatenate(boxes) if boxes else np.zeros((0, 4), dtype=np.int64)
+        return SpilledDepth(f, torch.from_numpy(off_all), torch.from_numpy(box_all), int(ds.height), int(ds.width),
+                            scale=0.001, background_value=0)
+
+    @staticmethod
+    def spill(src: CompactDepth, directory: Optional[str] = None, chunk: int = 4096) -> "SpilledDepth":
+        """The frames of an in-memory `CompactDepth` (its batch rows, in order) moved to a file.
+
+        Raises:
+            ValueError: `src` is not stored as uint16 (other storage reads values of 2**15
+                and above as depth, which the file's uint16 would not).
+        """
+        if src.flat.dtype != torch.uint16:
+            raise ValueError(f"only uint16 crops can be spilled to a file, got {src.flat.dtype}")
+        f = SpilledDepth._writer(directory)
+        offsets, boxes, pos = [], [], 0
+        for a in range(0, len(src), chunk):
+            part = src.select(torch.arange(a, min(len(src), a + chunk)))
+            bb = part.bboxes[part.indices]
+            sizes = bb[:, 2] * bb[:, 3]
+            for i, n in zip(part.offsets[part.indices].tolist(), sizes.tolist()):
+                f.write(memoryview(src.flat[i: i + n].numpy()))
+            offsets.append(torch.cumsum(sizes, 0) - sizes + pos)
+            boxes.append(bb)
+            pos += int(sizes.sum())
+        f.flush()
+        off = torch.cat(offsets) if offsets else torch.zeros(0, dtype=torch.long)
+        box = torch.cat(boxes) if boxes else torch.zeros(0, 4, dtype=torch.long)
+        return SpilledDepth(f, off, box, src.height, src.width, scale=src.scale,
+                            background_value=src.background_value)
+
+
+def _pread_into(fd: int, out: np.ndarray, offset: int) -> None:
+    """Fill `out` with the bytes of `fd` from `offset` on (positional reads: no shared file
+    position, so threads may read at once).
+
+    Raises:
+        OSError: the file ends early (truncated while in use).
+    """
+    view = memoryview(out).cast("B")
+    done = 0
+    while done < view.nbytes:
+        n = os.preadv(fd, [view[done:]], offset + done)
+        if n <= 0:
+            raise OSError(f"temporary depth file ends at byte {offset + done}, {view.nbytes - done} bytes short")
+        done += n
+
+
+DepthSource = Union[Tensor, CompactDepth, SpilledDepth]
 
 
 def source_len(source: DepthSource) -> int:

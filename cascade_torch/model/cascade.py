@@ -49,7 +49,7 @@ from torch import Tensor, nn
 from .. import __version__
 from ..config.constraints import CASCADE, ConfigError, cascade_rules, check
 from ..config.defaults import cascade_defaults, node_defaults
-from ..data.compact import CompactDepth, DepthSource, source_len, source_select
+from ..data.compact import CompactDepth, DepthSource, SpilledDepth, source_len, source_select
 from ..data.dataset import DepthDataset
 from ..evaluation.metrics import exact_mean, group_errors_cm
 from ..io.checkpoint import CheckpointError
@@ -628,7 +628,16 @@ class CascadedPoseRegressor(nn.Module):
         }
 
     @torch.jit.unused
-    def tensors(self) -> Dict[str, Tensor]:
+    def tensors(self, copy: bool = True) -> Dict[str, Tensor]:
+        """Every tensor of the model by name (what `save` writes and `from_parts` reads).
+
+        Args:
+            copy: return copies (a snapshot that later in-place changes, such as
+                back-fitting's leaf values, leave alone); False returns the tensors
+                themselves where they are contiguous (all are; see "Same config and seed,
+                same bits"), for a caller that only reads them at once: saving a
+                paper-size model then needs no second copy of its forests (about 2 GB).
+        """
         out = {"intrinsics": self.intrinsics, "default_bones": self.default_bones, "root_offset": self.root_offset,
                "init_q": self.a_pose}
         for i, st in enumerate(self.stages):
@@ -637,6 +646,8 @@ class CascadedPoseRegressor(nn.Module):
             _, _, reg = _regressor_record(st.regressor)
             for k, v in reg.items():
                 out[f"stages.{i}.regressor.{k}"] = v
+        if not copy:
+            return {k: v.detach().contiguous() for k, v in out.items()}
         return {k: v.detach().contiguous().clone() for k, v in out.items()}
 
     @torch.jit.unused
@@ -646,7 +657,7 @@ class CascadedPoseRegressor(nn.Module):
 
         from ..io.atomic import atomic_write
 
-        tensors, header = self.tensors(), self.header()
+        tensors, header = self.tensors(copy=False), self.header()  # read once, right here
         # the checksum lives inside the one header entry (a second metadata key could be
         # serialised in any order, and the same model must give the same bytes)
         header[CHECKSUM_KEY] = tensors_sha256(tensors, _canonical_header(header))
@@ -761,7 +772,8 @@ class FrameSet:
 
     @classmethod
     def from_dataset(cls, ds: Any, max_frames: Optional[int] = None,
-                     rows: Optional[Tensor] = None) -> "FrameSet":
+                     rows: Optional[Tensor] = None, depth_store: str = "memory",
+                     spill_dir: Optional[str] = None) -> "FrameSet":
         """A `DepthDataset` split as compact crops.
 
         Args:
@@ -769,7 +781,13 @@ class FrameSet:
             max_frames: keep this many frames, evenly spaced over the split (so every
                 clip contributes), when it holds more; None = all.
             rows: explicit positions in the split instead (overrides max_frames).
+            depth_store: "memory" (a `CompactDepth`, about 45 KB a frame of memory) or
+                "file" (a `SpilledDepth`: the same crops in a temporary file, read a chunk
+                of frames at a time; the same features to the bit).
+            spill_dir: folder of the temporary file of "file" (None: the system's).
         """
+        if depth_store not in DEPTH_STORES:
+            raise ValueError(f"depth_store must be one of {list(DEPTH_STORES)}, got {depth_store!r}")
         n = len(ds)
         if rows is None:
             if max_frames is not None and int(max_frames) < n:
@@ -777,7 +795,8 @@ class FrameSet:
             else:
                 rows = torch.arange(n)
         rows = torch.as_tensor(rows, dtype=torch.long)
-        src = CompactDepth.from_dataset(ds, rows)
+        src: DepthSource = (SpilledDepth.from_dataset(ds, rows, directory=spill_dir) if depth_store == "file"
+                            else CompactDepth.from_dataset(ds, rows))
         return cls(src, ds.q[rows], ds.bones[rows], ds.camera, ds.joints[rows])
 
     def subset(self, rows: Tensor) -> "FrameSet":
@@ -789,11 +808,16 @@ Frames = Union[FrameSet, DepthDataset]
 """What the fitter trains on: frames in memory, or a dataset split on disk."""
 
 
-def _as_frameset(x: Optional[Frames]) -> Optional[FrameSet]:
+DEPTH_STORES = ("memory", "file")
+"""Where the fitter keeps the depth crops of a dataset split (`FrameSet.from_dataset`)."""
+
+
+def _as_frameset(x: Optional[Frames], depth_store: str = "memory", spill_dir: Optional[str] = None
+                 ) -> Optional[FrameSet]:
     if x is None or isinstance(x, FrameSet):
         return x
     if hasattr(x, "indices") and hasattr(x, "foreground_crops"):
-        return FrameSet.from_dataset(x)
+        return FrameSet.from_dataset(x, depth_store=depth_store, spill_dir=spill_dir)
     raise TypeError(f"expected a FrameSet or DepthDataset, got {type(x).__name__}")
 
 
@@ -821,18 +845,22 @@ class CascadeFitter:
         train: `FrameSet` or `DepthDataset` (converted to compact crops).
         val: optional, likewise.
         skeleton: default `Skeleton.default()`.
+        depth_store: where the crops of a `DepthDataset` split go (`FrameSet.from_dataset`):
+            "memory" or "file". Not part of the config: the model is the same bits either way.
+        spill_dir: folder of the temporary crop files of "file" (None: the system's).
     """
 
     def __init__(self, cfg: CascadeConfig, learner: Learner, train: Frames, val: Optional[Frames] = None,
-                 skeleton: Optional[Skeleton] = None) -> None:
+                 skeleton: Optional[Skeleton] = None, depth_store: str = "memory",
+                 spill_dir: Optional[str] = None) -> None:
         cfg.validate()
         self.cfg = cfg
         self.learner = learner
         self.skeleton = skeleton if skeleton is not None else Skeleton.default()
         self.objective = make_objective(cfg.objective, self.skeleton, cfg.precondition, cfg.target, cfg.gn_damping,
                                         cfg.gn_iters, cfg.gn_prior, cfg.feature_frame, cfg.group_joints)
-        self.train = _as_frameset(train)
-        self.val = _as_frameset(val)
+        self.train = _as_frameset(train, depth_store, spill_dir)
+        self.val = _as_frameset(val, depth_store, spill_dir)
         if self.train is None or len(self.train) == 0:
             raise ValueError("CascadeFitter needs a non-empty training set")
         self.camera = self.train.camera

@@ -27,7 +27,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import torch
 from torch import Tensor
 
-from ..data.compact import CompactDepth, DepthSource, source_len, source_select
+from ..data.compact import DepthSource, source_len, source_select
 from ..ops.probes import combine_probes, probe_matrix, probe_points, project_probes, read_image
 from ..skeleton.definition import DEFAULT_LENGTHS, DEFAULT_RADII, LENGTH_NAMES, RADIUS_NAMES, Skeleton
 from .objectives import Objective
@@ -230,9 +230,10 @@ def compute_features(
         spec: the features.
         R: (B, J, 3, 3) joint world rotations under the current pose.
         p: (B, J, 3) joint world positions.
-        depth_source: (B, H, W) float32 metres, or a `CompactDepth` of B frames.
+        depth_source: (B, H, W) float32 metres, or a `CompactDepth` / `SpilledDepth` of B frames.
         camera: object with `fx, fy, cx, cy, width, height` (e.g. `Camera.kinect_v2()`).
-        chunk: frames per vectorised pass; about 1000 keeps the temporaries in cache.
+        chunk: frames per vectorised pass; about 1000 keeps the temporaries in cache (and
+            is how many frames of a `SpilledDepth` are read into memory at a time).
         mode: "depth_difference" (Eq. 6) or "relative" (see `combine_probes`).
         clip: clamp of the relative mode, metres.
 
@@ -248,7 +249,7 @@ def compute_features(
         raise ValueError(f"depth source holds {source_len(depth_source)} frames, poses {B}")
     if isinstance(depth_source, Tensor) and tuple(depth_source.shape[1:]) != (H, W):
         raise ValueError(f"depth images are {tuple(depth_source.shape[1:])}, camera expects {(H, W)}")
-    if isinstance(depth_source, CompactDepth) and (depth_source.height, depth_source.width) != (H, W):
+    if not isinstance(depth_source, Tensor) and (depth_source.height, depth_source.width) != (H, W):
         raise ValueError(f"compact depth is {(depth_source.height, depth_source.width)}, camera expects {(H, W)}")
     if mode not in FEATURE_MODES:
         raise ValueError(f"feature mode must be one of {list(FEATURE_MODES)}, got {mode!r}")

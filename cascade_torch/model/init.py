@@ -20,12 +20,12 @@ back-projection, mean shift) are `ops.foreground`'s, shared with the runtime and
 the body-part baseline.
 """
 
-from typing import Optional, Tuple
+from typing import Optional, Tuple, Union
 
 import torch
 from torch import Tensor
 
-from ..data.compact import CompactDepth, DepthSource
+from ..data.compact import CompactDepth, DepthSource, SpilledDepth
 from ..ops.foreground import evenly_spaced_ranks, grid_rays, is_foreground, mean_shift, mean_shift_cm, pixel_rays
 from ..ops.foreground import foreground_points as grid_foreground_points
 from ..skeleton.definition import Skeleton
@@ -53,7 +53,11 @@ def foreground_points(depth: Tensor, intrinsics: Tensor, stride: int = 4,
     return pts4[:, :3].transpose(1, 2), count
 
 
-def foreground_points_compact(src: CompactDepth, intrinsics: Tensor, stride: int = 4,
+POINTS_CHUNK = 512
+"""Frames per pass of `foreground_points_compact` inside `root_mode` (bounds its temporaries)."""
+
+
+def foreground_points_compact(src: Union[CompactDepth, SpilledDepth], intrinsics: Tensor, stride: int = 4,
                               n_points: int = 256, chunk: int = 4096) -> Tuple[Tensor, Tensor]:
     """`foreground_points` for compact storage, reading only the grid pixels in each crop.
 
@@ -71,7 +75,7 @@ def foreground_points_compact(src: CompactDepth, intrinsics: Tensor, stride: int
     cnt = torch.zeros(B, dtype=torch.int64)
     s = stride
     for a in range(0, B, chunk):
-        sub = src.select(torch.arange(a, min(B, a + chunk)))
+        sub = src.select(torch.arange(a, min(B, a + chunk))).loaded()  # read from a file if spilled
         b = len(sub)
         bb = sub.bboxes[sub.indices]  # (b, 4) x0, y0, w, h
         c0 = torch.div(bb[:, 0] + s - 1, s, rounding_mode="floor")
@@ -180,10 +184,20 @@ def root_mode(depth: DepthSource, camera, bandwidth: float = 0.15, iters: int = 
         return torch.cat(modes), torch.cat(counts)
     if (depth.height, depth.width) != (H, W):
         raise ValueError(f"compact depth is {(depth.height, depth.width)}, camera expects {(H, W)}")
-    pts, cnt = foreground_points_compact(depth, intr, stride, n_points, chunk)
-    modes = torch.cat([mean_shift(pts[a: a + chunk], bandwidth, iters) for a in range(0, len(depth), chunk)]) \
-        if len(depth) else torch.zeros(0, 3)
-    return modes, cnt
+    # Points and mean shift chunk by chunk: the points of every frame at once would take
+    # 12 KB a frame (1024 points), 1.9 GB for 159 K frames. The decoder's temporaries (about
+    # 400 KB a frame for its int64 pixel indices) are bounded by a smaller chunk of its own;
+    # it works pixel by pixel, so its chunk does not change a bit, and the mean shift sees
+    # the same `chunk`-frame batches as before.
+    if len(depth) == 0:
+        return torch.zeros(0, 3), torch.zeros(0, dtype=torch.int64)
+    modes, counts = [], []
+    for a in range(0, len(depth), chunk):
+        sub = depth.select(torch.arange(a, min(len(depth), a + chunk)))
+        pts, cnt = foreground_points_compact(sub, intr, stride, n_points, min(chunk, POINTS_CHUNK))
+        modes.append(mean_shift(pts, bandwidth, iters))
+        counts.append(cnt)
+    return torch.cat(modes), torch.cat(counts)
 
 
 def fit_root_offset(mode: Tensor, count: Tensor, q_star: Tensor) -> Tensor:

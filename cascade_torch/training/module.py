@@ -34,10 +34,14 @@ class CascadeModule:
         eval_batch_size: frames per forward pass when evaluating.
         thresholds_cm: thresholds D of the accuracy curve.
         model: an already fitted `CascadedPoseRegressor` (evaluation only).
+        depth_store: where the fitter keeps the splits' depth crops, "memory" or "file"
+            (`model.cascade.CascadeFitter`; the same model either way).
+        spill_dir: folder of the temporary crop files of "file" (None: the system's).
     """
 
     def __init__(self, cascade: Any = None, learner: Any = None, eval_batch_size: int = 256,
-                 thresholds_cm: Optional[Sequence[float]] = None, model: Any = None) -> None:
+                 thresholds_cm: Optional[Sequence[float]] = None, model: Any = None,
+                 depth_store: str = "memory", spill_dir: Optional[str] = None) -> None:
         from ..skeleton.definition import Skeleton
 
         if isinstance(cascade, Mapping):
@@ -51,6 +55,8 @@ class CascadeModule:
         self.skeleton = Skeleton.default()
         self.fitter = None
         self._model = model
+        self.depth_store = str(depth_store)
+        self.spill_dir = None if spill_dir is None else str(spill_dir)
         self._progress: Optional[Callable[[str, int, int], None]] = None
 
     # ------------------------------------------------------------- construction
@@ -64,7 +70,8 @@ class CascadeModule:
         if train is None:
             raise ValueError("data.split.train: the training split is empty (raise data.max_frames or the fraction)")
         learner = _ReportingLearner(self.learner, self._report) if self.learner is not None else None
-        self.fitter = CascadeFitter(self.cfg, learner, train, val, skeleton=self.skeleton)
+        self.fitter = CascadeFitter(self.cfg, learner, train, val, skeleton=self.skeleton,
+                                    depth_store=self.depth_store, spill_dir=self.spill_dir)
 
     def set_progress_hook(self, hook: Callable[[str, int, int], None]) -> None:
         """Where steps inside a stage are reported (the trainer's progress bar)."""

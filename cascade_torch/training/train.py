@@ -198,7 +198,9 @@ def _fit_and_test(cfg: DictConfig, ckpt_path: Optional[Path], out_dir: Path, t_s
     thresholds = thresholds_from(OmegaConf.to_container(cfg.accuracy_thresholds_cm))
     datamodule = DepthDataModule.from_config(cfg)
     module = CascadeModule(cascade=instantiate(cfg.model.cascade), learner=instantiate(cfg.learner),
-                           eval_batch_size=int(cfg.model.get("eval_batch_size", 256)), thresholds_cm=thresholds)
+                           eval_batch_size=int(cfg.model.get("eval_batch_size", 256)), thresholds_cm=thresholds,
+                           depth_store=str(cfg.model.get("depth_store", "file")),
+                           spill_dir=cfg.model.get("spill_dir"))
     logger = instantiate(cfg.trainer.logger) if cfg.trainer.get("logger") else None
     tkw = {k: v for k, v in OmegaConf.to_container(cfg.trainer, resolve=True).items()
            if k not in ("_target_", "callbacks", "logger")}

@@ -87,3 +87,10 @@ cascade:
 
 # Frames per forward pass when evaluating.
 eval_batch_size: 256
+# Where the fitter keeps the depth crops of the training and validation frames (about 45 KB
+# a frame at 512 x 424): "file" writes them to an unlinked temporary file in spill_dir (null:
+# the system's temporary folder; not a RAM-backed tmpfs, or nothing is saved) and reads a
+# chunk of 1,024 frames at a time when a stage probes them; "memory" holds them all
+# (7 GB for the 159 K training frames of +exp=depth15). The model is the same bits either way.
+depth_store: file
+spill_dir: null

@@ -424,3 +424,42 @@ def test_joint_position_own_joints_mirror_the_angle_hierarchy(data):
     assert logs[-1]["val"]["mean_joint_error_cm"] < logs[0]["val"]["mean_joint_error_cm"] + 1e-9
     with pytest.raises(ValueError, match="group_joints"):
         _cfg(group_joints="all")
+
+
+def test_depth_in_a_file_fits_the_same_model_as_depth_in_memory(data, tmp_path):
+    """depth_store="file" (crops spilled to a temporary file, read per chunk) changes no bit."""
+    from cascade_torch.data.compact import SpilledDepth
+    from cascade_torch.data.dataset import DatasetWriter, DepthDataset
+
+    train, _ = data
+    n = len(train)
+    d = torch.round(train.depth * 1000) / 1000
+    sk = Skeleton.default()
+    with DatasetWriter(tmp_path / "ds", CAM.to_dict(), n_dof=38, n_joints=len(sk.joint_names),
+                       n_bones=train.bones.shape[1]) as w:
+        w.add(d, (d < 50).to(torch.uint8), train.q_star, train.bones, sk.joints(train.q_star, train.bones),
+              torch.arange(n) % 4, torch.arange(n), torch.zeros(n, dtype=torch.long))
+        w.finish(["c0", "c1", "c2", "c3"], (0.75, 0.25, 0.0), 0)
+    tr, va = DepthDataset(tmp_path / "ds", "train"), DepthDataset(tmp_path / "ds", "val")
+    cfg = _cfg(root_stages=1, torso_stages=1, limb_stages=1, state_update="oob")
+    learner = ForestLearner(n_trees=4, max_depth=6, max_features=0.5, min_samples_leaf=1, n_jobs=1, bootstrap=True)
+    models = []
+    for store in ("memory", "file"):
+        fitter = CascadeFitter(cfg, learner, tr, va, depth_store=store, spill_dir=str(tmp_path))
+        assert isinstance(fitter.train.depth, SpilledDepth) == (store == "file")
+        while not fitter.done:
+            fitter.fit_stage()
+        path = tmp_path / f"{store}.safetensors"
+        fitter.model.save(path)
+        models.append((fitter.model.tensors(), path.read_bytes()))
+    (a, fa), (b, fb) = models
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert fa == fb
+    with pytest.raises(ValueError, match="depth_store"):
+        CascadeFitter(cfg, learner, tr, depth_store="disk")
+
+
+def test_tensors_without_copies_are_the_same_tensors(fitted):
+    fitter = fitted[0]
+    a, b = fitter.model.tensors(), fitter.model.tensors(copy=False)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) and b[k].is_contiguous() for k in a)

@@ -231,3 +231,30 @@ def test_compute_features_checks_shapes(skel):
         compute_features(spec, R, p, _depth_images(3, cam, 0), cam)
     with pytest.raises(ValueError, match="camera expects"):
         compute_features(spec, R, p, torch.zeros(2, 10, 10), cam)
+
+
+def test_spilled_crops_give_the_same_features(skel, tmp_path):
+    """Features read from crops in a temporary file (a chunk of frames at a time) equal those in memory."""
+    from cascade_torch.data.compact import SpilledDepth
+    from cascade_torch.model.features import stage_features
+    from cascade_torch.model.objectives import make_objective
+
+    cam = _cam()
+    n = 37
+    depth = torch.round(_depth_images(n, cam, 5) * 1000) / 1000
+    mem = CompactDepth.from_images(depth)
+    spilled = SpilledDepth.spill(mem, directory=str(tmp_path))
+    R, p = _random_frames(skel, n, 6)
+    spec = sample_features(skel, "torso", 60, generator=torch.Generator().manual_seed(1))
+    for mode in ("depth_difference", "relative"):
+        for chunk in (1, 8, 1024):  # (a batch of 1 may differ from larger ones in the last bit: other kernels)
+            ref = compute_features(spec, R, p, mem, cam, chunk=chunk, mode=mode)
+            assert torch.equal(compute_features(spec, R, p, spilled, cam, chunk=chunk, mode=mode), ref)
+    obj = make_objective("pose_gradient", skel)
+    g = torch.Generator().manual_seed(2)
+    q = skel.a_pose().expand(n, -1).clone()
+    q[:, 6:] += 0.3 * torch.randn(n, 32, generator=g)
+    q[:, 2] = 2.5
+    bones = skel.default_bones().expand(n, -1)
+    assert torch.equal(stage_features(obj, spec, q, bones, spilled, cam, chunk=10),
+                       stage_features(obj, spec, q, bones, mem, cam))

@@ -121,3 +121,23 @@ def test_bad_arguments(frames, skel):
         initial_pose(depth, CAM, skel, bandwidth=0.0)
     with pytest.raises(ValueError, match="shape"):
         initial_pose(depth[:, :10], CAM, skel)
+
+
+def test_root_mode_of_spilled_crops_and_any_points_chunk(frames, monkeypatch):
+    """Crops read from a file give the same bits, and the points pass's own chunk changes none."""
+    import cascade_torch.model.init as init
+    from cascade_torch.data.compact import SpilledDepth
+
+    depth, _ = frames
+    d = torch.round(depth * 1000) / 1000
+    d[d > 50] = BACKGROUND
+    d[4] = BACKGROUND
+    mem = CompactDepth.from_images(d)
+    ref = root_mode(mem, CAM, stride=2, n_points=128, chunk=5)
+    for points_chunk in (1, 2, 512):
+        monkeypatch.setattr(init, "POINTS_CHUNK", points_chunk)
+        for src in (mem, SpilledDepth.spill(mem)):
+            got = root_mode(src, CAM, stride=2, n_points=128, chunk=5)
+            assert torch.equal(got[0], ref[0]) and torch.equal(got[1], ref[1])
+    empty = root_mode(SpilledDepth.spill(mem).select(torch.zeros(0, dtype=torch.long)), CAM)
+    assert empty[0].shape == (0, 3) and empty[1].shape == (0,)
