@@ -1146,11 +1146,19 @@ class CascadeFitter:
         return out
 
     # ------------------------------------------------------------------ resume
-    def state_dict(self) -> Dict[str, Any]:
-        """Everything needed to resume exactly: plain tensors, str, numbers (weights_only-safe)."""
+    def state_dict(self, copy: bool = True) -> Dict[str, Any]:
+        """Everything needed to resume exactly: plain tensors, str, numbers (weights_only-safe).
+
+        Args:
+            copy: snapshot copies of the model's tensors (`CascadedPoseRegressor.tensors`);
+                False: the tensors themselves, for a caller that writes the state at once
+                and drops it (the trainer's checkpoints), so a paper-size cascade's forests
+                are not held twice.
+        """
         sd: Dict[str, Any] = {"format": FORMAT + ".fitter", "version": FORMAT_VERSION,
                               "config": self.cfg.to_dict(), "stage_index": self.stage_index,
-                              "model_header": json.dumps(self.model.header()), "model_tensors": self.model.tensors(),
+                              "model_header": json.dumps(self.model.header()),
+                              "model_tensors": self.model.tensors(copy=copy),
                               "train_state": self._train.state.clone()}
         if self._val is not None:
             sd["val_state"] = self._val.state.clone()

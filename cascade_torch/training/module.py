@@ -135,8 +135,10 @@ class CascadeModule:
         return self.fitter.backfit(cfg, on_epoch=on_epoch)
 
     # ------------------------------------------------------------------- state
-    def state_dict(self) -> Dict[str, Any]:
-        return {"fitter": self.fitter.state_dict(), "groups": list(self.fitter.groups)}
+    def state_dict(self, copy: bool = True) -> Dict[str, Any]:
+        """The fitter's state and the stage plan (`CascadeFitter.state_dict`; `copy=False`:
+        the model's own tensors, for a checkpoint written right away)."""
+        return {"fitter": self.fitter.state_dict(copy=copy), "groups": list(self.fitter.groups)}
 
     def load_state_dict(self, state: Dict[str, Any]) -> None:
         self.fitter.groups = [str(g) for g in state["groups"]]

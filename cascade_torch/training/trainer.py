@@ -25,6 +25,7 @@ The module contract (what `CascadeModule` in `module.py` implements; callbacks a
 
 from __future__ import annotations
 
+import inspect
 import logging
 import time
 from pathlib import Path
@@ -42,6 +43,18 @@ log = logging.getLogger(__name__)
 def _duration(seconds: float) -> str:
     s = int(round(seconds))
     return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+def _module_state(module: Any) -> Dict[str, Any]:
+    """The module's state for a checkpoint written at once: without copies of its tensors
+    where the module offers that (`CascadeModule.state_dict(copy=False)`), so that saving a
+    paper-size cascade does not hold its forests (about 2 GB) twice."""
+    fn = module.state_dict
+    try:
+        takes_copy = "copy" in inspect.signature(fn).parameters
+    except (TypeError, ValueError):  # a callable without a signature
+        takes_copy = False
+    return fn(copy=False) if takes_copy else fn()
 
 
 # ---------------------------------------------------------------------------- trainer
@@ -137,7 +150,7 @@ class Trainer:
             "format": CHECKPOINT_FORMAT,
             "stages_done": int(module.stages_done),
             "n_stages": int(module.n_stages),
-            "module": module.state_dict(),
+            "module": _module_state(module),
             "skeleton": module.skeleton_signature(),
             "trainer": {"history": plain_data(self.history), "fit_time_s": float(self.fit_time_s)},
             "callbacks": {cb.state_key: cb.state_dict() for cb in self.callbacks},

@@ -463,3 +463,12 @@ def test_tensors_without_copies_are_the_same_tensors(fitted):
     fitter = fitted[0]
     a, b = fitter.model.tensors(), fitter.model.tensors(copy=False)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) and b[k].is_contiguous() for k in a)
+
+
+def test_fitter_state_without_copies_holds_the_model_tensors(fitted):
+    fitter = fitted[0]
+    a, b = fitter.state_dict(), fitter.state_dict(copy=False)
+    ta, tb = a["model_tensors"], b["model_tensors"]
+    assert ta.keys() == tb.keys() and all(torch.equal(ta[k], tb[k]) for k in ta)
+    own = {t.data_ptr() for t in fitter.model.tensors(copy=False).values()}
+    assert all(t.data_ptr() in own for t in tb.values()) and not any(t.data_ptr() in own for t in ta.values())

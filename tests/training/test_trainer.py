@@ -445,3 +445,18 @@ def test_backfit_is_off_in_the_default_config():
     assert not any(isinstance(c, Backfit) for c in build_callbacks(cfg))
     cfg.trainer.callbacks.backfit.enabled = True
     assert sum(isinstance(c, Backfit) for c in build_callbacks(cfg)) == 1
+
+
+def test_checkpoints_take_the_module_state_without_copies_where_offered():
+    from cascade_torch.training.trainer import _module_state
+
+    class Plain:
+        def state_dict(self):
+            return {"copied": True}
+
+    class Offers:
+        def state_dict(self, copy: bool = True):
+            return {"copied": copy}
+
+    assert _module_state(Plain()) == {"copied": True}
+    assert _module_state(Offers()) == {"copied": False}
