@@ -38,6 +38,7 @@ measures memory rather than generalisation).
 from __future__ import annotations
 
 import json
+import mmap
 import os
 import shutil
 from pathlib import Path
@@ -62,6 +63,7 @@ __all__ = [
     "PROTOCOLS",
     "clip_split",
     "decode_frames",
+    "drop_pages",
     "encode_frames",
     "random_frame_split",
 ]
@@ -175,6 +177,32 @@ def decode_frames(bbox: np.ndarray, mask_bytes: np.ndarray, mask_len: np.ndarray
     lab = np.zeros(B * height * width, dtype=np.uint8)
     lab[flat] = labels
     return (torch.from_numpy(depth.reshape(B, height, width)), torch.from_numpy(lab.reshape(B, height, width)))
+
+
+def drop_pages(a: np.ndarray, start: np.ndarray, stop: np.ndarray) -> None:
+    """Hand back the pages of a read-only memory-mapped file that elements [start, stop) touched.
+
+    Reading a frame through `np.memmap` leaves its pages mapped into the process, where they
+    count as its resident memory until the mapping closes: 17.5 KB a training frame (depth
+    and masks) once a split's crops were decoded, 2.8 GB for the 159 K frames of
+    `+exp=depth15`. `MADV_DONTNEED` on a read-only shared mapping only unmaps them; the
+    kernel keeps them in its page cache while it has room, and a later read maps them again
+    with the same bytes. Anything that is not a file mapping (an in-memory array, a
+    platform without `madvise`) is left alone.
+
+    Args:
+        a: a 1-D array, `np.memmap` of a whole file (offset 0) or not.
+        start, stop: element positions (any shape); the span from the least start to the
+            greatest stop is released.
+    """
+    mm = getattr(a, "_mmap", None)
+    if mm is None or not hasattr(mm, "madvise") or not hasattr(mmap, "MADV_DONTNEED") or np.size(start) == 0:
+        return
+    isz = a.itemsize
+    lo = int(np.min(start)) * isz // mmap.PAGESIZE * mmap.PAGESIZE
+    hi = min(len(mm), -(-int(np.max(stop)) * isz // mmap.PAGESIZE) * mmap.PAGESIZE)
+    if hi > lo:
+        mm.madvise(mmap.MADV_DONTNEED, lo, hi - lo)
 
 
 # ------------------------------------------------------------------ splits
@@ -741,8 +769,12 @@ class DepthDataset(torch.utils.data.Dataset):
         ms, me = moff[rows], moff[rows + 1]
         vidx = _ranges(vs, ve - vs)
         midx = _ranges(ms, me - ms)
-        return decode_frames(np.asarray(bbox[rows]), np.asarray(mask[midx]), me - ms, np.asarray(values[vidx]),
-                             np.asarray(labels[vidx]), self.height, self.width)
+        out = decode_frames(np.asarray(bbox[rows]), np.asarray(mask[midx]), me - ms, np.asarray(values[vidx]),
+                            np.asarray(labels[vidx]), self.height, self.width)
+        # the pages just read would otherwise stay in this process's resident memory
+        for a, lo, hi in ((values, vs, ve), (labels, vs, ve), (mask, ms, me)):
+            drop_pages(a, lo, hi)
+        return out
 
     # ------------------------------------------------------------- calibration frames
     def _need_calibration(self) -> None:
@@ -817,6 +849,9 @@ class DepthDataset(torch.utils.data.Dataset):
             dense = np.zeros(int(h.sum()), dtype=np.uint16)
             dense[on] = np.asarray(self._depth[_ranges(vs, ve - vs)])
             flat[offsets[a]: offsets[a] + dense.shape[0]] = dense
+            # release the chunk's file pages (`drop_pages`), or the split stays resident twice
+            drop_pages(self._depth, vs, ve)
+            drop_pages(self._mask, ms, me)
         boxes = np.stack([bbox[:, 1], bbox[:, 0], bbox[:, 3], bbox[:, 2]], 1).copy()
         return flat, offsets[:-1].copy(), boxes
 

@@ -308,3 +308,22 @@ def test_every_frame_needs_its_calibration_frame(tmp_path):
             w.add_calibration(encode_frames(*_frames(4, 1)), torch.randn(4, 38))
             w.finish(["a"], (1.0, 0.0, 0.0), seed=0)
     assert not (tmp_path / "ds").exists()
+
+
+def test_pages_read_are_handed_back_and_read_again_the_same(tmp_path):
+    from cascade_torch.data.dataset import drop_pages
+
+    path = tmp_path / "ds"
+    _write(path)
+    ds = DepthDataset(path, "all")
+    first = ds.batch(np.arange(len(ds)))
+    crops = ds.foreground_crops(chunk=3)
+    assert ds._depth._mmap is not None  # a file mapping: what drop_pages releases
+    drop_pages(ds._depth, np.array([0]), np.array([ds._depth.shape[0]]))
+    again = ds.batch(np.arange(len(ds)))
+    assert all(torch.equal(first[k], again[k]) for k in first)
+    assert all(np.array_equal(a, b) for a, b in zip(crops, ds.foreground_crops(chunk=5)))
+    plain = np.arange(10)
+    drop_pages(plain, np.array([0]), np.array([10]))  # not a mapping: left alone
+    drop_pages(ds._mask, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
+    assert plain.tolist() == list(range(10))
