@@ -647,7 +647,16 @@ class CascadedPoseRegressor(nn.Module):
             for k, v in reg.items():
                 out[f"stages.{i}.regressor.{k}"] = v
         if not copy:
-            return {k: v.detach().contiguous() for k, v in out.items()}
+            res: Dict[str, Tensor] = {}
+            seen = set()
+            for k, v in out.items():
+                t = v.detach().contiguous()
+                ptr = t.untyped_storage().data_ptr()
+                # a tensor held twice (stages that share a regressor, as test models do) is
+                # copied: safetensors refuses shared storage, and a reload must not share it
+                res[k] = t.clone() if ptr and ptr in seen else t
+                seen.add(ptr)
+            return res
         return {k: v.detach().contiguous().clone() for k, v in out.items()}
 
     @torch.jit.unused

@@ -472,3 +472,16 @@ def test_fitter_state_without_copies_holds_the_model_tensors(fitted):
     assert ta.keys() == tb.keys() and all(torch.equal(ta[k], tb[k]) for k in ta)
     own = {t.data_ptr() for t in fitter.model.tensors(copy=False).values()}
     assert all(t.data_ptr() in own for t in tb.values()) and not any(t.data_ptr() in own for t in ta.values())
+
+
+def test_a_model_whose_stages_share_a_regressor_saves_without_copies(tmp_path):
+    from cascade_torch.testing.synthetic import synthetic_model
+
+    model = synthetic_model(1, 1, 1, n_trees=2, max_depth=5, n_features=16, n_samples=200, seed=7)
+    t = model.tensors(copy=False)
+    ptrs = [v.untyped_storage().data_ptr() for v in t.values() if v.untyped_storage().data_ptr()]
+    assert len(ptrs) == len(set(ptrs))
+    model.save(tmp_path / "m.safetensors")
+    again = CascadedPoseRegressor.load(tmp_path / "m.safetensors")
+    a, b = model.tensors(), again.tensors()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
