@@ -14,7 +14,8 @@ exported models (`python -m cascade_torch.bench`), then writes the report `doc` 
   error after every stage) and maximum probe offset, with the paper's quoted points;
 - Fig. 8: per-joint RMSE of the kinematic cascade, the joint-position cascade (Sun et al.
   2015) and the Kinect-like body-part baseline, with the paper's means;
-- §5.2: the objectives in one table; Table 1: frames per second on the fast runtime;
+- §5.2: the objectives in one table (the headline and the joint-position models also with
+  back-fitting); Table 1: frames per second on the fast runtime;
 - both protocols (whole clips held out, the paper's random frames) for the headline model.
 
 Finished runs are reused (a run folder whose `metrics.json` says `finished`, made with the
@@ -74,6 +75,7 @@ PANELS = {
 
 # The headline model: the package's best kinematic cascade (README, "Accuracy levers").
 HEADLINE = ("model.cascade.objective=euler", "model.cascade.body_stages=2")
+BACKFIT = "trainer.callbacks.backfit.enabled=true"
 # §5.2: name -> (what it computes, overrides replacing HEADLINE).
 OBJECTIVES: Dict[str, Tuple[str, Tuple[str, ...]]] = {
     "pose_gradient_eq3": ("Eq. 3 verbatim: raw pose gradient, one step size per stage, raw units",
@@ -88,6 +90,12 @@ OBJECTIVES: Dict[str, Tuple[str, Tuple[str, ...]]] = {
     "joint_position_own": ("joint positions with the angle models' hierarchy and budget",
                            ("model.cascade.objective=joint_position", "model.cascade.group_joints=own",
                             "model.cascade.body_stages=0")),
+    # Back-fitting is not the paper's, but it is what puts the angle model ahead on the full shared mocap
+    # (README, "Accuracy levers"), so both sides of the comparison get it.
+    "headline_backfit": ("the headline model, all stages' leaves then fine-tuned on the final joint loss",
+                         HEADLINE + (BACKFIT,)),
+    "joint_position_backfit": ("joint positions (whole-body), all stages' leaves then fine-tuned on the final loss",
+                               ("model.cascade.objective=joint_position", "model.cascade.body_stages=0", BACKFIT)),
 }
 
 
@@ -534,14 +542,20 @@ def write_report(scale: Scale, data_kind: str, command: str, runs: Dict[str, Dic
               "bone-length error (cm)", "stages", "training (s)"]
     _write_csv(figdir / "objectives.csv", header, obj_rows)
     e = {r[0]: float(r[2]) if r[2] != "-" else float("inf") for r in obj_rows}
+    angle = min(e["headline"], e["euler"], e["pose_gradient"])
+
+    def holds(a: float, b: float) -> str:
+        return "holds" if a < b else "does not hold"
+
     verdicts.append(f"§5.2: the paper's kinematic pose gradient beats joint positions (2.44 against 5.53 cm). Eq. 3 "
-                    f"verbatim here: {e['pose_gradient_eq3']:.2f} cm, the best angle model {min(e['headline'], e['euler'], e['pose_gradient']):.2f} cm, "
+                    f"verbatim here: {e['pose_gradient_eq3']:.2f} cm, the best angle model {angle:.2f} cm, "
                     f"joint positions {e['joint_position']:.2f} cm (with the angle models' hierarchy "
-                    f"{e['joint_position_own']:.2f} cm) -> **"
-                    f"{'holds' if min(e['headline'], e['euler'], e['pose_gradient']) < e['joint_position'] else 'does not hold'}"
-                    f" here** against the whole-body joint regressor, **"
-                    f"{'holds' if min(e['headline'], e['euler'], e['pose_gradient']) < e['joint_position_own'] else 'does not hold'}"
-                    f"** against the one with the same hierarchy; bone lengths stay exact only with the angle models.")
+                    f"{e['joint_position_own']:.2f} cm) -> **{holds(angle, e['joint_position'])} here** against the "
+                    f"whole-body joint regressor, **{holds(angle, e['joint_position_own'])}** against the one with the "
+                    f"same hierarchy; with back-fitting on both sides, {e['headline_backfit']:.2f} against "
+                    f"{e['joint_position_backfit']:.2f} cm -> **"
+                    f"{holds(e['headline_backfit'], e['joint_position_backfit'])}**; bone lengths stay exact only with "
+                    f"the angle models.")
     lines += ["## §5.2: the objectives", "", f"![objectives]({rel}/objectives.png)", "", _md_table(header, obj_rows),
               "", verdicts[-1], ""]
 

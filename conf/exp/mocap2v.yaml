@@ -4,8 +4,10 @@
 # frames, whole clips held out for val and test), 16 extremely randomised trees
 # (scikit-learn's ExtraTreesRegressor, about 5x faster to fit than a random forest
 # here) of depth 12 per stage on bootstraps of 80 % of the frames, stages 5 / 10 / 5,
-# 1,600 features sampled per stage. Trains in 11-15 minutes on 2 cores (joint_position
-# to pose_gradient), after a first run has built the two-view dataset.
+# 1,600 features sampled per stage, Euler residual with two whole-body stages (37 stages),
+# then all stages' leaves back-fitted on the final joint loss. About 19 minutes of stages
+# and 9 of back-fitting on 2 cores shared with one other job, after a first run has built
+# the two-view dataset (7 minutes).
 #   python -m cascade_torch.train +exp=mocap2v [model.cascade.objective=joint_position]
 defaults:
   - override /data: shared_mocap
@@ -33,3 +35,10 @@ model:
     # 7.49 cm (joint_position 6.80 cm; with the angle objectives' hierarchy, 8.42 cm).
     objective: euler
     body_stages: 2
+
+# Measured at full size (held-out clips, estimated bones): 5.63 cm without back-fitting,
+# 4.79 cm with it (joint_position without it: 4.90 cm). Off in the package's defaults.
+trainer:
+  callbacks:
+    backfit:
+      enabled: true

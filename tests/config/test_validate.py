@@ -60,6 +60,8 @@ def test_the_two_view_experiment_uses_bootstrapped_extra_trees(tmp_path):
     assert cfg.learner.kind == "extra" and cfg.learner.bootstrap is True
     assert cfg.model.cascade.state_update == "oob"
     assert cfg.data.views_per_pose == 2 and cfg.learner.max_depth == 12 and cfg.learner.n_trees == 16
+    # the experiment back-fits; the package's default does not
+    assert cfg.trainer.callbacks.backfit.enabled is True
 
 
 @pytest.mark.parametrize("override, key", [
