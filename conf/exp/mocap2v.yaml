@@ -37,7 +37,8 @@ model:
     body_stages: 2
 
 # Measured at full size (held-out clips, estimated bones): 5.63 cm without back-fitting,
-# 4.79 cm with it (joint_position without it: 4.90 cm). Off in the package's defaults.
+# 4.79 cm with it (joint_position: 4.90 cm without, 4.49 cm with). Off in the package's
+# defaults.
 trainer:
   callbacks:
     backfit:
