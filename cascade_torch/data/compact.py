@@ -26,7 +26,41 @@ from .. import BACKGROUND
 __all__ = ["CompactDepth", "DepthSource", "SpilledDepth", "source_len", "source_select"]
 
 
-class CompactDepth:
+class _CropTable:
+    """Where each stored frame's crop lies and which stored frames a view holds.
+
+    The layout `CompactDepth` (crops in memory) and `SpilledDepth` (crops in a file) share.
+
+    Args:
+        offsets: (N,) int64 start of each stored frame's crop (elements).
+        bboxes: (N, 4) int (x0, y0, w, h) per stored frame.
+        height, width: full image size.
+        indices: (B,) long stored-frame index of each batch row; all if None.
+        scale: metres per stored unit.
+        background_value: stored value meaning "no foreground".
+    """
+
+    def __init__(self, offsets: Tensor, bboxes: Tensor, height: int, width: int,
+                 indices: Optional[Tensor], scale: float, background_value: int) -> None:
+        if bboxes.dim() != 2 or bboxes.shape[1] != 4 or offsets.shape != bboxes.shape[:1]:
+            raise ValueError(f"bboxes must be (N, 4) and offsets (N,), got {tuple(bboxes.shape)} and "
+                             f"{tuple(offsets.shape)}")
+        self.offsets = offsets.long()
+        self.bboxes = bboxes.long()
+        self.height, self.width = int(height), int(width)
+        self.indices = torch.arange(bboxes.shape[0]) if indices is None else torch.as_tensor(indices).long()
+        self.scale = float(scale)
+        self.background_value = int(background_value)
+
+    def __len__(self) -> int:
+        return int(self.indices.shape[0])
+
+    @property
+    def shape(self) -> Tuple[int, int, int]:
+        return (len(self), self.height, self.width)
+
+
+class CompactDepth(_CropTable):
     """Read-only view of frames stored as foreground crops in one flat array.
 
     Frame `n` occupies `flat[offsets[n] : offsets[n] + h_n * w_n]`, the row-major
@@ -50,16 +84,8 @@ class CompactDepth:
                  indices: Optional[Tensor] = None, scale: float = 0.001, background_value: int = 0) -> None:
         if flat.dim() != 1:
             raise ValueError(f"flat must be 1-D, got shape {tuple(flat.shape)}")
-        if bboxes.dim() != 2 or bboxes.shape[1] != 4 or offsets.shape != bboxes.shape[:1]:
-            raise ValueError(f"bboxes must be (N, 4) and offsets (N,), got {tuple(bboxes.shape)} and "
-                             f"{tuple(offsets.shape)}")
+        super().__init__(offsets, bboxes, height, width, indices, scale, background_value)
         self.flat = flat
-        self.offsets = offsets.long()
-        self.bboxes = bboxes.long()
-        self.height, self.width = int(height), int(width)
-        self.indices = torch.arange(bboxes.shape[0]) if indices is None else torch.as_tensor(indices).long()
-        self.scale = float(scale)
-        self.background_value = int(background_value)
         # torch.take has no uint16 kernel: read uint16 storage through an int16 view.
         # Values of 2**15 mm (32.8 m) and above then turn negative; like 0 they are
         # not a depth a Kinect reports, so `raw > 0` rejects them together with the
@@ -68,13 +94,6 @@ class CompactDepth:
         self._extra_bg = 0 < self.background_value < 32768
         inv = 1.0 / self.scale
         self._inv_scale: Optional[float] = float(round(inv)) if abs(inv - round(inv)) < 1e-9 * inv else None
-
-    def __len__(self) -> int:
-        return int(self.indices.shape[0])
-
-    @property
-    def shape(self) -> Tuple[int, int, int]:
-        return (len(self), self.height, self.width)
 
     def select(self, rows: Tensor) -> "CompactDepth":
         """The sub-batch `rows` (indices into this source's batch dimension)."""
@@ -191,7 +210,7 @@ class CompactDepth:
                             torch.tensor(boxes, dtype=torch.long), H, W, scale=scale)
 
 
-class SpilledDepth:
+class SpilledDepth(_CropTable):
     """Foreground crops like `CompactDepth`'s, kept in a temporary file and read per chunk.
 
     The crops of every stored frame lie back to back in one unlinked file (native uint16,
@@ -215,23 +234,8 @@ class SpilledDepth:
 
     def __init__(self, file: IO[bytes], offsets: Tensor, bboxes: Tensor, height: int, width: int,
                  indices: Optional[Tensor] = None, scale: float = 0.001, background_value: int = 0) -> None:
-        if bboxes.dim() != 2 or bboxes.shape[1] != 4 or offsets.shape != bboxes.shape[:1]:
-            raise ValueError(f"bboxes must be (N, 4) and offsets (N,), got {tuple(bboxes.shape)} and "
-                             f"{tuple(offsets.shape)}")
+        super().__init__(offsets, bboxes, height, width, indices, scale, background_value)
         self.file = file
-        self.offsets = offsets.long()
-        self.bboxes = bboxes.long()
-        self.height, self.width = int(height), int(width)
-        self.indices = torch.arange(bboxes.shape[0]) if indices is None else torch.as_tensor(indices).long()
-        self.scale = float(scale)
-        self.background_value = int(background_value)
-
-    def __len__(self) -> int:
-        return int(self.indices.shape[0])
-
-    @property
-    def shape(self) -> Tuple[int, int, int]:
-        return (len(self), self.height, self.width)
 
     def select(self, rows: Tensor) -> "SpilledDepth":
         """The sub-batch `rows` (indices into this source's batch dimension), read nothing yet."""
