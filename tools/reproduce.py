@@ -90,8 +90,8 @@ OBJECTIVES: Dict[str, Tuple[str, Tuple[str, ...]]] = {
     "joint_position_own": ("joint positions with the angle models' hierarchy and budget",
                            ("model.cascade.objective=joint_position", "model.cascade.group_joints=own",
                             "model.cascade.body_stages=0")),
-    # Back-fitting is not the paper's, but it is what puts the angle model ahead on the full shared mocap
-    # (README, "Accuracy levers"), so both sides of the comparison get it.
+    # Back-fitting is not the paper's; it is the largest single gain of either model on the full shared
+    # mocap (README, "Accuracy levers"), so both sides of the comparison get it.
     "headline_backfit": ("the headline model, all stages' leaves then fine-tuned on the final joint loss",
                          HEADLINE + (BACKFIT,)),
     "joint_position_backfit": ("joint positions (whole-body), all stages' leaves then fine-tuned on the final loss",
