@@ -61,6 +61,13 @@ def _fmt(v: float, step: float = 1.0) -> str:
     return f"{v:.{decimals}f}"
 
 
+def _canvas(size: Tuple[int, int], bottom: int) -> Tuple[np.ndarray, int, int, int, int]:
+    """A white picture and its plot area: (img, left, top, plot width, plot height)."""
+    w, h = size
+    left, right, top = 80, 24, 48
+    return np.full((h, w, 3), 255, np.uint8), left, top, w - left - right, h - top - bottom
+
+
 def _draw_ylabel(img: np.ndarray, ylabel: str, top: int, ph: int) -> None:
     """A vertical y-axis label at the left edge, centred on the plot's height `ph`."""
     # OpenCV draws text horizontally only: draw it on a strip and rotate the strip.
@@ -128,9 +135,7 @@ def draw_curves(
         (H, W, 3) uint8 BGR image.
     """
     w, h = size
-    img = np.full((h, w, 3), 255, np.uint8)
-    left, right, top, bottom = 80, 24, 48, 64
-    pw, ph = w - left - right, h - top - bottom
+    img, left, top, pw, ph = _canvas(size, bottom=64)
     xs_all = [float(x) for _, xs, _ in curves for x in xs if math.isfinite(float(x))]
     ys_all = [float(y) for _, _, ys in curves for y in ys if math.isfinite(float(y))]
     if x_range is None:
@@ -238,10 +243,8 @@ def draw_bars(
     Returns:
         (H, W, 3) uint8 BGR image.
     """
-    w, h = size
-    img = np.full((h, w, 3), 255, np.uint8)
-    left, right, top, bottom = 80, 24, 48, 110
-    pw, ph = w - left - right, h - top - bottom
+    w, bottom = size[0], 110  # room for the rotated group labels
+    img, left, top, pw, ph = _canvas(size, bottom)
     vals = [float(v) for _, vs in series for v in vs if math.isfinite(float(v))]
     vals += [float(y) for _, y, _ in hlines]
     y1 = max(vals, default=1.0) * 1.08 or 1.0

@@ -25,6 +25,8 @@ from typing import Any, Dict, Iterator, List
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from profile_stages import parse_args  # noqa: E402  (the same command line)
 
 MB = 1024.0 ** 2
 
@@ -108,12 +110,7 @@ def _nbytes(obj: Any) -> int:
 
 
 def main(argv: List[str]) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("dataset", help="a built dataset folder")
-    ap.add_argument("overrides", nargs="*", help="train config overrides, e.g. +exp=depth15 learner.n_trees=4")
-    ap.add_argument("--stages", type=int, default=None, help="fit only this many stages (default: all)")
-    ap.add_argument("--json", default=None, help="also write the figures here")
-    a = ap.parse_args(argv)
+    a = parse_args(argv, __doc__.split("\n\n")[0])
 
     import torch
 

@@ -76,13 +76,18 @@ class Profile:
         setattr(owner, attr, timed)
 
 
-def main(argv: List[str]) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def parse_args(argv: List[str], description: str) -> argparse.Namespace:
+    """The command line both profilers take: a dataset, train overrides, --stages, --json."""
+    ap = argparse.ArgumentParser(description=description)
     ap.add_argument("dataset", help="a built dataset folder")
     ap.add_argument("overrides", nargs="*", help="train config overrides, e.g. +exp=depth15 learner.kind=extra")
     ap.add_argument("--stages", type=int, default=None, help="fit only this many stages (default: all)")
     ap.add_argument("--json", default=None, help="also write the figures here")
-    a = ap.parse_args(argv)
+    return ap.parse_args(argv)
+
+
+def main(argv: List[str]) -> int:
+    a = parse_args(argv, __doc__.split("\n\n")[0])
 
     import torch
     from hydra.utils import instantiate

@@ -124,6 +124,10 @@ class Scale:
 
 
 _EXTRA = ("learner.kind=extra", "learner.bootstrap=true")
+# The values of Fig. 5 a, b and d (the paper's); each scale picks its base value among them.
+_DEPTHS = ("5", "10", "15", "20")
+_TREES = ("1", "8", "16", "24")
+_PROBES = ("0.05", "0.08", "0.1", "0.12", "0.15", "0.2", "1.0")
 SCALES: Dict[str, Scale] = {
     "smoke": Scale(
         "smoke",
@@ -132,9 +136,9 @@ SCALES: Dict[str, Scale] = {
         procedural_data=("+exp=depth15", "data=procedural", "data.max_frames=1500", "data.views_per_pose=1",
                          "data.source.n_clips=30", "data.source.frames_per_clip=100", "camera=half_res"),
         fixed=_EXTRA + ("learner.max_features=0.6", "model.cascade.n_features=200"),
-        sweeps={"depth": (("5", "10", "15", "20"), "10"), "trees": (("1", "8", "16", "24"), "8"),
+        sweeps={"depth": (_DEPTHS, "10"), "trees": (_TREES, "8"),
                 "stages": (("s1_1_1", "s1_2_1", "s2_3_2", "s3_5_3"), "s1_2_1"),
-                "probe": (("0.05", "0.08", "0.1", "0.12", "0.15", "0.2", "1.0"), "0.1")},
+                "probe": (_PROBES, "0.1")},
         baseline=("train_frames=120", "test_frames=120", "offset_frames=40", "tpose_train=8", "tpose_test=4",
                   "clf.n_trees=3"),
         bench_seconds=1.0,
@@ -147,9 +151,9 @@ SCALES: Dict[str, Scale] = {
         procedural_data=("+exp=depth15", "data=procedural", "data.max_frames=20000", "data.views_per_pose=1",
                          "data.source.n_clips=200", "data.source.frames_per_clip=150"),
         fixed=_EXTRA + ("learner.max_features=0.6", "model.cascade.n_features=400"),
-        sweeps={"depth": (("5", "10", "15", "20"), "10"), "trees": (("1", "8", "16", "24"), "8"),
+        sweeps={"depth": (_DEPTHS, "10"), "trees": (_TREES, "8"),
                 "stages": (("s1_2_1", "s2_3_2", "s3_5_3", "s5_10_5"), "s2_3_2"),
-                "probe": (("0.05", "0.08", "0.1", "0.12", "0.15", "0.2", "1.0"), "0.1")},
+                "probe": (_PROBES, "0.1")},
         baseline=("train_frames=1500", "test_frames=1000"),
         bench_seconds=3.0,
         about="about an hour on 2 cores: all shared motion capture, every frame whose joints moved 10 cm "
@@ -161,9 +165,9 @@ SCALES: Dict[str, Scale] = {
         procedural_data=("+exp=depth15", "data=procedural", "data.max_frames=200000",
                          "data.source.n_clips=1500", "data.source.frames_per_clip=150"),
         fixed=_EXTRA + ("learner.max_features=0.6",),
-        sweeps={"depth": (("5", "10", "15", "20"), "15"), "trees": (("1", "8", "16", "24"), "16"),
+        sweeps={"depth": (_DEPTHS, "15"), "trees": (_TREES, "16"),
                 "stages": (("s1_2_1", "s3_5_3", "s5_10_5", "s8_15_8"), "s5_10_5"),
-                "probe": (("0.05", "0.08", "0.1", "0.12", "0.15", "0.2", "1.0"), "0.1")},
+                "probe": (_PROBES, "0.1")},
         baseline=("train_frames=20000", "test_frames=5000"),
         bench_seconds=5.0,
         about="the paper's §5.1 setting: 200 K frames (ten views per pose), 16 trees of depth 15, "
