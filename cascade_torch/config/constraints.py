@@ -425,6 +425,7 @@ DATA: Dict[str, Constraint] = {
     "scene": (Options(("room",)), None),
     "calibration": (Boolean(),),
     "truncate": (Real(0.0, 1.0, unit=" (the probability that a frame is cut by an image border)"), None),
+    "mirror": (Real(0.0, 1.0, unit=" (the share of frames showing their pose's left-right mirror image)"), None),
 }
 """`data` (conf/data/*.yaml), read by `data.build` and checked by `train` / `evaluate`."""
 

@@ -11,7 +11,8 @@
 2. the height of the feet above the clip's floor is kept (jumps stay jumps):
    the floor is the clip's own (procedural) or the `data.floor_quantile`
    quantile of the lowest foot point over the clip (mocap);
-3. each kept pose is rendered `data.views_per_pose` times, each view with its
+3. each kept pose is rendered `data.views_per_pose` times (`data.mirror` of
+   those frames show the pose's left-right mirror image), each view with its
    own body shape (`body` config, `BodySampler`) and placement (`place`):
    heading uniform in `placement.yaw_deg` (or the full circle), the camera
    `placement.camera_height` above a level floor (camera frame = world frame,
@@ -62,7 +63,7 @@ from torch import Tensor
 
 from ..camera.pinhole import Camera
 from ..skeleton.body import BodyModel, BodySampler
-from ..skeleton.definition import Skeleton
+from ..skeleton.definition import Skeleton, mirror_pose
 from .clips import Clip, ClipSource
 from .dataset import DatasetWriter, encode_frames
 from .procedural import body_bounds
@@ -135,6 +136,25 @@ def heights_above_floor(clip: Clip, body: BodyModel, floor_quantile: float = 0.9
     foot = body_bounds(body, clip.q.to(torch.float64), bones.to(torch.float64))[2]
     floor = clip.floor_y if clip.floor_y is not None else float(torch.quantile(foot, floor_quantile))
     return (floor - foot).clamp(0.0, max_height)
+
+
+def mirrored_frames(n: int, fraction: Optional[float]) -> Tensor:
+    """Which of a clip's `n` frames (pose-major, view-minor) show their pose's mirror image.
+
+    Frame k is mirrored when floor((k + 1) f) - floor(k f) = 1: an exact share `f` spread
+    evenly along the clip, with no random draw (the other streams stay as they were). With
+    f = 0.5 and two views per pose, every pose is seen once as performed and once mirrored.
+
+    Args:
+        n: frames of the clip. fraction: f in [0, 1], or None (no mirroring).
+
+    Returns:
+        (n,) bool.
+    """
+    if not fraction:
+        return torch.zeros(n, dtype=torch.bool)
+    k = torch.arange(n + 1, dtype=torch.float64)
+    return torch.diff(torch.floor(k * float(fraction))) > 0
 
 
 def _uniform(g: torch.Generator, n: int, lo: Tensor | float, hi: Tensor | float) -> Tensor:
@@ -303,6 +323,7 @@ def _settings(cfg: DictConfig) -> Dict[str, Any]:
     s["scene"] = d.get("scene")
     s["calibration"] = bool(d["calibration"])
     s["truncate"] = d.get("truncate")
+    s["mirror"] = d.get("mirror")
     s["threads"], s["workers"], s["prefetch"] = d["threads"], d["workers"], d["prefetch"]
     s["on_error"] = d["on_error"]  # what to do with a clip that cannot be read: stop or skip
     return s
@@ -649,7 +670,10 @@ def _build(cfg: DictConfig, s: Dict[str, Any], t0: float, client: Optional[Any] 
                         clip_ids.append(clip.id)
                         kt = torch.as_tensor(keep)
                         # Views of one pose are adjacent: pose-major, view-minor.
-                        cols = [clip.q[kt].repeat_interleave(V, 0), h.repeat_interleave(V, 0),
+                        q_views = clip.q[kt].repeat_interleave(V, 0)
+                        flip = mirrored_frames(q_views.shape[0], s["mirror"])
+                        q_views[flip] = mirror_pose(q_views[flip])
+                        cols = [q_views, h.repeat_interleave(V, 0),
                                 torch.full((keep.shape[0] * V,), ci, dtype=torch.int32),
                                 kt.to(torch.int32).repeat_interleave(V, 0),
                                 torch.arange(V, dtype=torch.int32).repeat(keep.shape[0])]
@@ -679,6 +703,7 @@ def _build(cfg: DictConfig, s: Dict[str, Any], t0: float, client: Optional[Any] 
                               "poses_total": poses_total, "poses_kept": poses_kept,
                               "views_per_pose": V, "min_joint_motion": s["min_joint_motion"],
                               "noise": noise_on, "workers": n_workers, "calibration_frames": s["calibration"],
+                              "mirror": s["mirror"],
                               "dask_worker_threads": in_flight,
                           "seconds_in": {k: round(v, 3) for k, v in seconds.items()}, **stats},
                     "source": {"kind": s["source"].get("kind"), "n_clips_available": len(source)},

@@ -511,3 +511,40 @@ def tpose_poses(n: int, generator: Optional[torch.Generator] = None, jitter_deg:
     q[:, 3:] += math.radians(jitter_deg) * u
     lim = sk.limits.double()
     return torch.maximum(torch.minimum(q, lim[:, 1]), lim[:, 0]).float()
+
+
+def _mirror_name(name: str) -> str:
+    """The name of `name`'s counterpart on the other side ("lhand" <-> "rhand"); itself if central."""
+    for a, b in (("l", "r"), ("r", "l")):
+        other = b + name[1:]
+        if name.startswith(a) and other in DOF_NAMES + JOINT_NAMES:
+            return other
+    return name
+
+
+# Left-right mirror image through the body's sagittal plane x = 0 (x -> -x). The rest
+# offsets of the two sides are mirror images and every DOF turns about a coordinate axis,
+# so with M = diag(-1, 1, 1): M Rx(a) M = Rx(a), M Ry(b) M = Ry(-b), M Rz(c) M = Rz(-c).
+# A mirrored pose is then the pose with its sides swapped, its y and z angles and root_tx
+# negated - exact for any Euler order, and the joint limits map onto each other.
+MIRROR_DOF: List[int] = [DOF_NAMES.index(_mirror_name(n)) for n in DOF_NAMES]
+MIRROR_SIGN: List[float] = [-1.0 if n == "root_tx" or n.endswith(("_ry", "_rz")) else 1.0 for n in DOF_NAMES]
+MIRROR_JOINT: List[int] = [JOINT_NAMES.index(_mirror_name(n)) for n in JOINT_NAMES]
+
+
+def mirror_pose(q: Tensor) -> Tensor:
+    """The left-right mirror image of poses (reflected through the plane x = 0).
+
+    With the same bones, `joints(mirror_pose(q))[..., MIRROR_JOINT, :]` is `joints(q)` with
+    x negated (the left hand goes where the right hand was, reflected).
+
+    Args:
+        q: (..., 38) poses, any float dtype.
+
+    Returns:
+        (..., 38) the mirrored poses, same dtype; within the joint limits if `q` is.
+    """
+    if q.shape[-1] != len(DOF_NAMES):
+        raise ValueError(f"mirror_pose: expected (..., {len(DOF_NAMES)}) poses, got shape {tuple(q.shape)}")
+    sign = torch.tensor(MIRROR_SIGN, dtype=q.dtype, device=q.device)
+    return q[..., MIRROR_DOF] * sign

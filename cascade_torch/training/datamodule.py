@@ -23,7 +23,7 @@ _CACHE_VERSION = 1
 _NOT_HASHED = ("path", "output", "protocol", "workers", "threads", "prefetch", "verify", "on_error")
 # Keys added after datasets were cached, left out of the hash while they are off (null), so
 # that the caches of configs that do not use them keep their names.
-_HASHED_WHEN_SET = ("truncate",)
+_HASHED_WHEN_SET = ("truncate", "mirror")
 
 
 def _container(node: Any) -> Any:

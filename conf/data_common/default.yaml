@@ -49,6 +49,11 @@ calibration: true
 # the lower body below a row between chest and knees, half a band at a random border;
 # cascade_torch.render.truncate), or null for whole-body views only.
 truncate: null
+# Left-right mirrored poses: the share of frames (spread evenly along each clip, no random
+# draw) that show their pose reflected through the body's midplane (sides swapped; the
+# truth is the mirrored pose), or null for the poses as performed. 0.5 with two views per
+# pose: every pose once as performed and once mirrored, twice the distinct poses per frame.
+mirror: null
 # A clip that cannot be read (or gives non-finite poses): stop the build naming it, or skip it.
 on_error: stop
 # Checksums of a cached dataset compared when a run opens it: full (every byte, once per run),

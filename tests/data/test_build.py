@@ -19,7 +19,7 @@ from cascade_torch.data import DatasetWriter, DepthDataset, MocapFolderSource, P
 from cascade_torch.data import build as B
 from cascade_torch.data.procedural import body_bounds
 from cascade_torch.data.sources import shared_data_dir
-from cascade_torch.skeleton.definition import Skeleton
+from cascade_torch.skeleton.definition import Skeleton, mirror_pose
 
 REPO = Path(__file__).resolve().parents[2]
 CONF = str(REPO / "conf")
@@ -277,3 +277,19 @@ def test_truncated_views_cut_some_frames_and_keep_the_rest(tmp_path):
     assert 3 <= int(lost.sum()) <= 17
     with pytest.raises(B.BuildConfigError, match="truncate"):
         B.build(_cfg(TINY + [f"data.output={tmp_path / 'x'}", "data.truncate=1.5"]))
+
+
+def test_mirrored_frames_show_the_pose_reflected_and_spread_evenly(tmp_path):
+    assert B.mirrored_frames(6, 0.5).tolist() == [False, True] * 3
+    assert not B.mirrored_frames(5, None).any() and B.mirrored_frames(5, 1.0).all()
+    a, b = tmp_path / "plain", tmp_path / "mirrored"
+    B.build(_cfg(TINY + [f"data.output={a}", "seed=3", "data.views_per_pose=2"]))
+    B.build(_cfg(TINY + [f"data.output={b}", "seed=3", "data.views_per_pose=2", "data.mirror=0.5"]))
+    pa, pb = DepthDataset(a, split="all"), DepthDataset(b, split="all")
+    # every pose's second view is its mirror image; the first views are the same frames
+    assert torch.equal(pa.q[0::2], pb.q[0::2]) and torch.equal(pa.bones, pb.bones)
+    assert torch.equal(pb.q[1::2, 6:], mirror_pose(pa.q[1::2])[:, 6:])
+    sk = Skeleton.default()
+    assert (sk.joints(pb.q.double(), pb.bones.double()) - pb.joints.double()).abs().max() < 1e-5
+    with pytest.raises(B.BuildConfigError, match="mirror"):
+        B.build(_cfg(TINY + [f"data.output={tmp_path / 'x'}", "data.mirror=2"]))

@@ -5,7 +5,7 @@ import io
 import pytest
 import torch
 
-from cascade_torch.skeleton.definition import Skeleton
+from cascade_torch.skeleton.definition import DOF_NAMES, MIRROR_JOINT, Skeleton, mirror_pose
 
 
 @pytest.fixture(scope="module")
@@ -178,3 +178,17 @@ def test_jacobian_into_a_reused_buffer(sk: Skeleton) -> None:
         sk.jacobian(q, bones, torch.empty(50, 72, 37, dtype=torch.float64))
     with pytest.raises(ValueError, match="float64"):
         sk.jacobian(q, bones, torch.empty(50, 72, 38))
+
+
+def test_mirror_pose_reflects_the_joints_and_keeps_the_limits(sk: Skeleton) -> None:
+    q, bones = _random_poses(sk, 64), _random_bones(sk, 64)
+    m = mirror_pose(q)
+    J, Jm = sk.joints(q, bones), sk.joints(m, bones)[:, MIRROR_JOINT]
+    Jm[..., 0] = -Jm[..., 0]
+    assert (J - Jm).abs().max() < 1e-12
+    assert torch.equal(mirror_pose(m), q)
+    lim = sk.limits.double()
+    assert torch.equal(torch.sort(mirror_pose(lim.T).T, dim=1).values, lim)
+    assert MIRROR_JOINT[0] == 0 and DOF_NAMES[0] == "root_tx"  # the root maps onto itself
+    with pytest.raises(ValueError, match="38"):
+        mirror_pose(q[:, :37])
