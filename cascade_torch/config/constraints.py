@@ -310,6 +310,7 @@ CASCADE: Dict[str, Constraint] = {
     "torso_stages": (Int(0),),
     "limb_stages": (Int(0),),
     "body_stages": (Int(0),),
+    "lead_body_stages": (Int(0),),
     "n_features": (Int(1),),
     "probe_radius": (Real(0.0, 5.0, "right", unit=" metres"),),
     "limb_probe_scale": (Numbers(Real(0.0, 20.0, "neither")),),
@@ -482,7 +483,8 @@ BODY_PARTS: Dict[str, Constraint] = {
 # ------------------------------------------------------------------- cross-key rules
 def cascade_rules(values: Any, prefix: str = "", error: ErrorFactory = ConfigError) -> None:
     """At least one stage in total (checked when the three counts are valid integers)."""
-    counts = [lookup(values, k, 0) for k in ("root_stages", "torso_stages", "limb_stages", "body_stages")]
+    counts = [lookup(values, k, 0) for k in ("root_stages", "torso_stages", "limb_stages", "body_stages",
+                                                "lead_body_stages")]
     if all(_is_int(c) for c in counts) and sum(counts) == 0:
         raise error(f"{prefix}.root_stages" if prefix else "root_stages",
                     "root_stages + torso_stages + limb_stages + body_stages must be >= 1, got 0")

@@ -100,6 +100,7 @@ HEADER_V1_MIGRATION: Dict[str, Any] = {
     "stages.feature_mode": "depth_difference",  # files from before feature_mode: Eq. 6 features
     "stages.feature_clip": 0.5,  # files from before feature_clip
     "config.body_stages": 0,  # files from before whole-body stages
+    "config.lead_body_stages": 0,  # files from before whole-body stages ahead of the limbs
     "config.leaf_fit": "target",  # files from before joint-space leaves
     "config.leaf_iters": 1,
     "config.limb_probe_scale": [],
@@ -144,6 +145,10 @@ class CascadeConfig:
         root_stages, torso_stages, limb_stages: stage counts (paper: 5, 10, 5 per limb).
         body_stages: whole-body refinement stages after the limbs, each over all 38 DOF
             (not in the paper; 0 = its cascade).
+        lead_body_stages: whole-body stages between the torso and the limbs (not in the
+            paper): they move the limbs off the initial pose with probes around every joint,
+            as the joint-position regressor's root and torso stages do, before the limb
+            stages, whose probes only see the neighbourhood of the limb's current estimate.
         n_features: features sampled per stage.
         probe_radius: the limbs' probe-ball radius of Eq. 8, metres.
         limb_probe_scale: factors on `probe_radius` for the limb stages of the first
@@ -213,6 +218,7 @@ class CascadeConfig:
     torso_stages: int = _default("torso_stages")
     limb_stages: int = _default("limb_stages")
     body_stages: int = _default("body_stages")
+    lead_body_stages: int = _default("lead_body_stages")
     n_features: int = _default("n_features")
     probe_radius: float = _default("probe_radius")
     limb_probe_scale: Tuple[float, ...] = _default("limb_probe_scale")
@@ -260,7 +266,7 @@ class CascadeConfig:
 
     def stage_groups(self) -> List[str]:
         """Group of every stage in Algorithm 2's order; limbs interleaved per round."""
-        return (["root"] * self.root_stages + ["torso"] * self.torso_stages
+        return (["root"] * self.root_stages + ["torso"] * self.torso_stages + ["body"] * self.lead_body_stages
                 + [g for _ in range(self.limb_stages) for g in LIMB_GROUPS] + ["body"] * self.body_stages)
 
     def stage_probe_radius(self, stage: int) -> float:

@@ -10,6 +10,11 @@ cascade:
   # pose_gradient (the paper's, Eq. 3), joint_position (Sun et al. 2015: no kinematic
   # model) or euler (angle residual q* - q).
   objective: pose_gradient
+  # Whole-body stages (all 38 DOF, probes around every joint) between the torso and the
+  # limb stages: limbs then start from a pose the whole-body features moved, not from the
+  # initial pose, around which a limb's probes cannot see it raised. The body_stages of
+  # the stage presets come after the limbs.
+  lead_body_stages: 0
   # Features sampled per stage (Eq. 6-7); 50 % unary by default.
   n_features: 400
   # The limbs' probe-ball radius of Eq. 8, metres (paper: 100 mm); root and torso scale it up.

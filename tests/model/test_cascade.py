@@ -383,15 +383,15 @@ def test_joint_space_leaves_body_stages_and_wide_limb_probes(data, tmp_path):
     probes: the loss stays monotone, bones exact, the saved model predicts the fitter's poses."""
     train, val = data
     cfg = _cfg(leaf_fit="joint", state_update="oob", root_stages=1, torso_stages=1, limb_stages=1, body_stages=1,
-               limb_probe_scale=[3.0, 1.0])
-    assert cfg.stage_groups()[-1] == "body"
-    assert cfg.stage_probe_radius(2) == pytest.approx(3.0 * cfg.probe_radius)
+               lead_body_stages=1, limb_probe_scale=[3.0, 1.0])
+    assert cfg.stage_groups() == ["root", "torso", "body", "left_arm", "right_arm", "left_leg", "right_leg", "body"]
+    assert cfg.stage_probe_radius(3) == pytest.approx(3.0 * cfg.probe_radius)
     assert cfg.stage_probe_radius(0) == cfg.probe_radius
     fitter = CascadeFitter(cfg, _learner(), train, val)
     logs = [fitter.fit_stage() for _ in range(fitter.n_stages)]
     for l in logs:
         assert l["loss_after"] <= l["loss_before"]
-    assert fitter.model.stages[-1].dofs.numel() == 38
+    assert fitter.model.stages[-1].dofs.numel() == 38 == fitter.model.stages[2].dofs.numel()
     model = fitter.model.eval()
     path = tmp_path / "m.safetensors"
     model.save(path)
