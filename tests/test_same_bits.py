@@ -32,7 +32,7 @@ DATA = {"name": "procedural", "source": {"kind": "procedural", "n_clips": 6, "fr
         "split": {"train": 0.6, "val": 0.2, "test": 0.2}, "path": None, "protocol": "random_frame"}
 
 LEARNERS = ("linear", "random_forest", "extra_trees_oob", "soft_trees")
-OBJECTIVES = ("pose_gradient", "euler", "joint_position")
+OBJECTIVES = ("gauss_newton", "pose_gradient", "euler", "joint_position")
 
 
 def _non_contiguous(t: Tensor) -> Tensor:
@@ -159,7 +159,7 @@ def test_memory_checkpoint_file_and_resume_predict_the_same_bits(dm, tmp_path, k
 
 def test_the_thread_count_does_not_change_predictions_or_metrics(dm, tmp_path):
     """A batch large enough for torch's parallel kernels (over 32 K elements per op)."""
-    m = _module("random_forest", "pose_gradient")
+    m = _module("random_forest", "gauss_newton")
     Trainer(default_root_dir=tmp_path, enable_progress_bar=False).fit(m, dm)
     test = dm.dataset("test")
     depth = test.batch(list(range(len(test))))["depth"].repeat(40, 1, 1)

@@ -122,9 +122,14 @@ class Real:
 
 @dataclass(frozen=True)
 class Options:
-    """One of `choices` (compared with ==)."""
+    """One of `choices` (compared with ==).
+
+    `retired` pairs a value that was once a choice with what to write instead; it is
+    still refused, and the message says where it went.
+    """
 
     choices: Tuple[Any, ...]
+    retired: Tuple[Tuple[Any, str], ...] = ()
 
     def accepts(self, v: Any) -> bool:
         try:
@@ -134,6 +139,13 @@ class Options:
 
     def describe(self) -> str:
         return f"one of {list(self.choices)}"
+
+    def hint(self, v: Any) -> str:
+        """What replaces `v` if it is a retired choice, else ""."""
+        for old, instead in self.retired:
+            if isinstance(v, str) and v == old:
+                return instead
+        return ""
 
 
 @dataclass(frozen=True)
@@ -235,9 +247,12 @@ def describe(constraint: Constraint) -> str:
 
 
 def check_value(key: str, value: Any, constraint: Constraint, error: ErrorFactory = ConfigError) -> Any:
-    """Return `value` if `constraint` accepts it, else raise `error(key, "expected ..., got ...")`."""
+    """Return `value` if `constraint` accepts it, else raise `error(key, "expected ..., got ...")`
+    (followed by "; WHAT TO WRITE INSTEAD" for a retired choice of an `Options` form)."""
     if not accepts(constraint, value):
-        raise error(key, f"expected {describe(constraint)}, got {value!r}")
+        hints = [f.hint(value) for f in constraint if isinstance(f, Options)]
+        hint = next((h for h in hints if h), "")
+        raise error(key, f"expected {describe(constraint)}, got {value!r}" + (f"; {hint}" if hint else ""))
     return value
 
 
@@ -317,7 +332,10 @@ CASCADE: Dict[str, Constraint] = {
     "feature_mode": (Options(FEATURE_MODES),),
     "feature_frame": (Options(FEATURE_FRAMES),),
     "feature_clip": (Real(0.0, math.inf, "neither", unit=" metres"),),
-    "precondition": (Options(PRECONDITIONERS),),
+    "precondition": (Options(PRECONDITIONERS, retired=(
+        ("gauss_newton", "the damped Gauss-Newton target is an objective of its own now: use "
+                         "objective=gauss_newton (with precondition=none; precondition only scales "
+                         "objective=pose_gradient's Eq. 3 gradient)"),)),),
     "target": (Options(TARGETS),),
     "max_train_samples": (Int(1), None),
     "line_search_loss": (Options(LINE_SEARCH_LOSSES),),
@@ -480,11 +498,17 @@ BODY_PARTS: Dict[str, Constraint] = {
 
 # ------------------------------------------------------------------- cross-key rules
 def cascade_rules(values: Any, prefix: str = "", error: ErrorFactory = ConfigError) -> None:
-    """At least one stage in total (checked when the three counts are valid integers)."""
+    """At least one stage in total (checked when the three counts are valid integers);
+    a precondition other than "none" only with objective=pose_gradient (the only one that reads it)."""
     counts = [lookup(values, k, 0) for k in ("root_stages", "torso_stages", "limb_stages", "body_stages")]
     if all(_is_int(c) for c in counts) and sum(counts) == 0:
         raise error(f"{prefix}.root_stages" if prefix else "root_stages",
                     "root_stages + torso_stages + limb_stages + body_stages must be >= 1, got 0")
+    objective, precondition = lookup(values, "objective", None), lookup(values, "precondition", "none")
+    if objective != "pose_gradient" and precondition != "none":
+        raise error(f"{prefix}.precondition" if prefix else "precondition",
+                    f"{precondition!r} scales objective=pose_gradient's gradient only, got objective={objective}; "
+                    f"set precondition=none")
 
 
 def forest_rules(values: Any, prefix: str = "", error: ErrorFactory = ConfigError) -> None:

@@ -34,7 +34,7 @@ __all__ = [
 ]
 
 KNOWN_OBJECTIVES: Sequence[str] = tuple(CASCADE["objective"][0].choices)  # type: ignore[union-attr]
-"""The objectives of the paper's §5.2."""
+"""What `model.cascade.objective` takes: the paper's §5.2 objectives and gauss_newton."""
 
 
 def _get(cfg: Any, key: str, default: Any = _MISSING) -> Any:

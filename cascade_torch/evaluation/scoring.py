@@ -15,7 +15,8 @@ log = logging.getLogger(__name__)
 
 
 def _kinematic(model: Any) -> bool:
-    """Whether the model's q drives FK (pose_gradient / euler), so bone lengths hold by construction."""
+    """Whether the model's q drives FK (gauss_newton / pose_gradient / euler), so bone lengths hold by
+    construction."""
     cfg = getattr(model, "cfg", None) or getattr(model, "config", None)
     obj = getattr(cfg, "objective", None) if cfg is not None else getattr(model, "objective", None)
     if isinstance(cfg, Mapping):

@@ -15,17 +15,17 @@ training set, then the train (and validation) states move on. Only one stage's
 feature matrix exists at a time. Its `state_dict` holds the stages so far and
 the current states, so a resumed fit is bit-identical to an uninterrupted one.
 
-Defaults versus the paper. `CascadeConfig`'s defaults are the best pose-gradient
-variant measured on the shared mocap (clip-held-out), which departs from a
+Defaults versus the paper. `CascadeConfig`'s defaults are the best joint-error
+target measured on the shared mocap (clip-held-out), which departs from a
 literal reading of the paper in four documented, switchable places:
-`precondition="gauss_newton"` (Newton boosting: the per-frame damped
+`objective="gauss_newton"` (Newton boosting: the per-frame damped
 Gauss-Newton step instead of the raw gradient of Eq. 3, whose translation and
 rotation components differ ~50x in scale), `target="stage"` (the residual
 against the stage's own ground truth `q^{s,*}` of Algorithm 1, line 3, so the
 root stage aims at the true root rather than at a compromise for the A-pose
 limbs), `feature_mode="relative"` (probe depth relative to the probe, see
 features.py) and `init_pose="mean"` (the training set's mean joint angles
-instead of the A-pose). `precondition="none", target="full",
+instead of the A-pose). `objective="pose_gradient", precondition="none", target="full",
 feature_mode="depth_difference", init_pose="a_pose"` is the paper verbatim.
 The line search always minimises Eq. 4 against the true joints
 (`line_search_loss="full"`), so the Eq. 2 training loss never increases.
@@ -108,9 +108,41 @@ HEADER_V1_MIGRATION: Dict[str, Any] = {
 _INIT_KEYS: Dict[str, str] = {"bandwidth": "init_bandwidth", "iters": "init_iters", "stride": "init_stride",
                               "n_points": "init_points"}
 
+# (objective, precondition) as older files and configs store them -> the name of what they
+# computed: the damped Gauss-Newton target was `pose_gradient` with that preconditioner.
+RENAMED_OBJECTIVES: Dict[Tuple[str, str], str] = {("pose_gradient", "gauss_newton"): "gauss_newton"}
+
+
+def migrate_objective(config: Dict[str, Any]) -> Dict[str, Any]:
+    """A copy of a `CascadeConfig` dict with an objective named as it is today.
+
+    `objective="pose_gradient", precondition="gauss_newton"` becomes
+    `objective="gauss_newton", precondition="none"` (the same targets); every objective
+    but pose_gradient gets `precondition="none"`, since none of them ever read it (an
+    older euler run stores the package default of its time, "gauss_newton"). Anything
+    else is returned unchanged, so a current dict passes through as it is.
+
+    Args:
+        config: `CascadeConfig.to_dict()` of any version (extra keys such as Hydra's
+            `_target_` are kept).
+
+    Returns:
+        the migrated copy.
+    """
+    out = dict(config)
+    objective, precondition = out.get("objective"), out.get("precondition")
+    if not isinstance(objective, str) or not isinstance(precondition, str):
+        return out
+    out["objective"] = RENAMED_OBJECTIVES.get((objective, precondition), objective)
+    if out["objective"] != "pose_gradient":
+        out["precondition"] = "none"
+    return out
+
 
 def migrate_header(header: Dict[str, Any]) -> Dict[str, Any]:
-    """A copy of a version-1 checkpoint header with every entry of `HEADER_V1_MIGRATION` present."""
+    """A copy of a version-1 checkpoint header with every entry of `HEADER_V1_MIGRATION`
+    present and its objective named as today (`migrate_objective`, applied to the config
+    and the header's own `objective` entry together)."""
     out = dict(header)
     out["config"] = dict(header.get("config") or {})
     out["stages"] = [dict(st) for st in header.get("stages", [])]
@@ -118,6 +150,13 @@ def migrate_header(header: Dict[str, Any]) -> Dict[str, Any]:
         where, key = path.split(".")
         for entry in ([out["config"]] if where == "config" else out["stages"]):
             entry.setdefault(key, value)
+    if "objective" in out:
+        # the header's objective is the one inference reads; the config's is its record
+        cfg = migrate_objective({**out["config"], "objective": out["objective"]})
+        out["objective"] = cfg["objective"]
+        if "objective" not in out["config"]:
+            del cfg["objective"]
+        out["config"] = cfg
     return out
 
 
@@ -140,7 +179,9 @@ class CascadeConfig:
     plain `python -m cascade_torch.train`. The ranges are `config.constraints.CASCADE`.
 
     Attributes:
-        objective: "pose_gradient" (paper), "joint_position" or "euler".
+        objective: "gauss_newton" (damped Gauss-Newton steps on the joint error, not in
+            the paper), "pose_gradient" (the paper's Eq. 3), "joint_position" or "euler"
+            (objectives.py).
         root_stages, torso_stages, limb_stages: stage counts (paper: 5, 10, 5 per limb).
         body_stages: whole-body refinement stages after the limbs, each over all 38 DOF
             (not in the paper; 0 = its cascade).
@@ -157,18 +198,20 @@ class CascadeConfig:
             turns with the body, not with the limb's current, possibly wrong, angles; the
             joint-position objective always indexes this way).
         feature_clip: clamp of the relative features, metres.
-        precondition: "none" (paper), "jacobi" or "gauss_newton" (pose_gradient only,
-            see objectives.py).
-        target: "full" or "stage" ground truth of the pose-gradient target (objectives.py).
+        precondition: pose_gradient only: "none" (paper) or "jacobi" (objectives.PoseGradient);
+            "none" for every other objective.
+        target: "full" or "stage" ground truth of the gauss_newton and pose_gradient
+            targets (objectives.JointResidual).
         max_train_samples: frames per stage the learner is fitted on (a seeded random
             subset; the line search and the state update always use every frame); None = all.
         line_search_loss: "full" (Eq. 4 against the true joints: the training loss of
             Eq. 2 never increases) or "stage" (against the stage's own ground truth,
             consistent with target="stage"; then only that loss is monotone).
-        gn_damping: Levenberg-Marquardt damping of precondition="gauss_newton".
-        gn_iters: Gauss-Newton steps summed into each target of precondition="gauss_newton".
-        gn_prior: "zero" or "truth": what the Gauss-Newton damping pulls towards
-            (objectives.PoseGradient).
+        gn_damping: Levenberg-Marquardt damping of objective="gauss_newton" (and of the
+            leaf steps of leaf_fit="joint").
+        gn_iters: Gauss-Newton steps summed into each target of objective="gauss_newton".
+        gn_prior: "zero" or "truth": what gauss_newton's damping pulls towards
+            (objectives.GaussNewton).
         line_search_beta0: first trial step of a group's first line search (later
             stages start from the previous beta of their group).
         line_search_rel_tol: relative accuracy of beta at which Brent's method stops.
@@ -1177,8 +1220,9 @@ class CascadeFitter:
         """Restore stages and states saved by `state_dict` (same config and data)."""
         if sd.get("format") != FORMAT + ".fitter":
             raise CheckpointError(f"not a CascadeFitter state: format {sd.get('format')!r}")
-        if sd["config"] != self.cfg.to_dict():
-            diff = sorted(k for k in self.cfg.to_dict() if sd["config"].get(k) != getattr(self.cfg, k))
+        saved = migrate_objective(sd["config"])  # a state from before gauss_newton had its name
+        if saved != self.cfg.to_dict():
+            diff = sorted(k for k in self.cfg.to_dict() if saved.get(k) != getattr(self.cfg, k))
             raise CheckpointError(f"fitter state was made with another config; keys differ: {diff}")
         if sd["train_state"].shape != self._train.state.shape:
             raise CheckpointError(f"fitter state holds {tuple(sd['train_state'].shape)} train states, this "

@@ -1,23 +1,28 @@
 """Regression objectives of the cascade (paper §4.2.1 and the §5.2 comparison).
 
 An `Objective` says what a stage's regressor learns and how its output moves the
-state. All three share the loss of Eq. 2, `L = sum_i ||J(state_i) - J(q_i*)||^2`,
+state. All four share the loss of Eq. 2, `L = sum_i ||J(state_i) - J(q_i*)||^2`,
 and a step size per stage found by `line_search` on that loss (Eq. 4), so every
 stage can only lower the training loss (beta = 0 is always a candidate):
 
 - `pose_gradient` (the paper's): state `q (B, 38)`, target Eq. 3
   `dq = -(dJ/dq)^T (J(q) - J(q*))` on the stage's DOF, update Eq. 5.
-  `precondition` turns the gradient into a better-scaled direction: "jacobi"
-  divides by the batch mean of `diag(J^T J)` (translation and rotation
-  gradients differ by ~50x in scale), "gauss_newton" solves the per-frame damped
-  normal equations (Newton boosting). `target="stage"` takes the residual
-  against the stage's own ground truth (Algorithm 1's `q^{s,*}`: the current
-  pose with the stage's DOF set to their true values) instead of `J(q*)`.
+  `precondition="jacobi"` divides it by the batch mean of `diag(J^T J)`
+  (translation and rotation gradients differ by ~50x in scale): still Eq. 3's
+  direction per DOF, one scale per column for the whole batch.
+- `gauss_newton` (not in the paper; the package default): state `q`, target the
+  per-frame damped Gauss-Newton step on the stage's DOF, `gn_iters` of them summed
+  (Newton boosting): what lowers Eq. 2 to second order, not its gradient. It was
+  called `pose_gradient` with `precondition="gauss_newton"` before it got its name.
 - `joint_position` (Sun et al. 2015, the paper's "without kinematic model"
   baseline): state = the joint positions `(B, J, 3)` themselves, target `J* - J`
   on the joints the stage's DOF would move, no bone-length constraint; features
   are indexed in a root-aligned frame built from the current joints.
 - `euler`: state `q`, target the angle residual `q* - q` (wrapped to (-pi, pi]).
+
+For `pose_gradient` and `gauss_newton`, `target="stage"` takes the residual against
+the stage's own ground truth (Algorithm 1's `q^{s,*}`: the current pose with the
+stage's DOF set to their true values) instead of `J(q*)`.
 
 States are plain tensors; `dims` are indices into the state flattened to
 `(B, D_state)` (DOF indices for q, `3 j + c` for joints).
@@ -32,8 +37,10 @@ from torch import Tensor
 from ..evaluation.metrics import exact_sum
 from ..skeleton.definition import Skeleton
 
-OBJECTIVES: Tuple[str, ...] = ("pose_gradient", "joint_position", "euler")
-PRECONDITIONERS: Tuple[str, ...] = ("none", "jacobi", "gauss_newton")
+OBJECTIVES: Tuple[str, ...] = ("pose_gradient", "gauss_newton", "joint_position", "euler")
+# How `pose_gradient` scales Eq. 3's gradient; the damped Gauss-Newton step is an objective
+# of its own (`gauss_newton`), not a scaling of the gradient.
+PRECONDITIONERS: Tuple[str, ...] = ("none", "jacobi")
 TARGETS: Tuple[str, ...] = ("full", "stage")
 GN_PRIORS: Tuple[str, ...] = ("zero", "truth")
 FEATURE_FRAMES: Tuple[str, ...] = ("joint", "root")
@@ -42,7 +49,7 @@ JOINT_TARGETS: Tuple[str, ...] = ("moved", "own")
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0  # 0.618...
 
 
-# Levenberg floor of the damped Gauss-Newton preconditioner, relative to the mean
+# Levenberg floor of the damped Gauss-Newton step, relative to the mean
 # curvature of the stage's DOF in a frame: the system is H + damping (diag H + floor).
 GN_FLOOR = 1.0
 
@@ -387,35 +394,101 @@ class Objective:
         return (d * d).sum((1, 2))
 
 
-class PoseGradient(Objective):
+class JointResidual(Objective):
+    """Targets built from the joint residual of Eq. 3, `J(q) - J(q^{s,*})` (or `J(q*)`).
+
+    The common part of `PoseGradient` and `GaussNewton`: which ground truth the
+    residual is taken against.
+
+    Args:
+        skeleton: the skeleton.
+        target: "full": the residual against the true joints `J(q*)` (Eq. 3 read
+            literally); "stage": against `J(q with the stage's DOF set to q*)`, the
+            stage's own ground truth `q^{s,*}` of Algorithm 1, line 3 (the other
+            DOF keep their current values, so the target points at the true
+            values of the stage's DOF instead of at a compromise that makes up for
+            the parts later stages will fix).
+        feature_frame: see `Objective`.
+    """
+
+    def __init__(self, skeleton: Skeleton, target: str = "full", feature_frame: str = "joint") -> None:
+        super().__init__(skeleton, feature_frame)
+        if target not in TARGETS:
+            raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
+        self.target_mode = target
+
+    def stage_joints(self, state: Tensor, state_star: Tensor, bones: Tensor, dims: Tensor,
+                     gt_joints: Optional[Tensor] = None) -> Tensor:
+        """What the target's residual is taken against: `q^{s,*}`'s joints for
+        `target="stage"`, the true joints for "full"."""
+        if self.target_mode == "stage":
+            return super().stage_joints(state, state_star, bones, dims, gt_joints)
+        return self.skeleton.joints(state_star, bones) if gt_joints is None else gt_joints
+
+
+class PoseGradient(JointResidual):
     """The paper's negative pose gradient (Eq. 3) on the stage's DOF.
 
     Args:
         skeleton: the skeleton.
-        precondition: "none" (the paper), "jacobi" (divide each DOF's gradient by
-            the batch mean of its `diag(J^T J)` entry) or "gauss_newton" (per frame,
-            solve `(H + damping (diag(H) + mean(diag H) I)) dq = -J_s^T r`, H =
-            J_s^T J_s, on the stage's DOF: the second-order step of Newton boosting,
-            Levenberg-Marquardt damped).
-        damping: the Levenberg-Marquardt factor of "gauss_newton".
-        gn_iters: Gauss-Newton steps summed into the target of "gauss_newton".
-        gn_prior: what the damping pulls each step towards: "zero" (Levenberg-Marquardt)
-            or "truth" (the angle residual `q* - q` of the stage's DOF). They differ where
-            the joints cannot see a DOF (a straight arm's twist): "zero" leaves it where it
-            is, "truth" moves it to its true value, which the next joint's bend needs.
-        target: "full": the residual against the true joints `J(q*)` (Eq. 3 read
-            literally); "stage": against `J(q with the stage's DOF set to q*)`, the
-            stage's own ground truth `q^{s,*}` of Algorithm 1, line 3 (the other
-            DOF keep their current values, so the gradient points at the true
-            values of the stage's DOF instead of at a compromise that makes up for
-            the parts later stages will fix).
+        precondition: "none" (Eq. 3 verbatim) or "jacobi" (divide each DOF's gradient
+            by the batch mean of its `diag(J^T J)` entry: the same direction per DOF,
+            comparable units across DOF).
+        target: "full" or "stage" (`JointResidual`).
+        feature_frame: see `Objective`.
     """
 
     name = "pose_gradient"
 
     def __init__(self, skeleton: Skeleton, precondition: str = "none", target: str = "full",
-                 damping: float = 0.1, gn_iters: int = 1, gn_prior: str = "zero", feature_frame: str = "joint") -> None:
-        super().__init__(skeleton, feature_frame)
+                 feature_frame: str = "joint") -> None:
+        super().__init__(skeleton, target, feature_frame)
+        if precondition not in PRECONDITIONERS:
+            moved = " (the damped Gauss-Newton step is objective 'gauss_newton' now, GaussNewton)" \
+                if precondition == "gauss_newton" else ""
+            raise ValueError(f"precondition must be one of {PRECONDITIONERS}, got {precondition!r}{moved}")
+        self.precondition = precondition
+
+    def gradient(self, state: Tensor, bones: Tensor, gt_joints: Tensor) -> Tensor:
+        """Full negative gradient -(dJ/dq)^T (J(q) - J*): (B, 38), via `jacobian_t`."""
+        res = self.skeleton.joints(state, bones) - gt_joints
+        return -self.skeleton.jacobian_t(state, bones, res)
+
+    def target(self, state: Tensor, state_star: Tensor, bones: Tensor, dims: Tensor,
+               gt_joints: Optional[Tensor] = None) -> Tensor:
+        gt = self.stage_joints(state, state_star, bones, dims, gt_joints)
+        g = self.gradient(state, bones, gt)[:, dims]
+        if self.precondition == "jacobi":
+            g = g / self.jacobi_scale(state, bones, dims).clamp_min(1e-8).to(g.dtype)
+        return g
+
+
+class GaussNewton(JointResidual):
+    """Damped Gauss-Newton steps on the stage's DOF (Newton boosting; not the paper's Eq. 3).
+
+    Per frame, solve `(H + damping (diag(H) + mean(diag H) I)) dq = -J_s^T r`,
+    H = J_s^T J_s, on the stage's DOF (`damped_step`), `gn_iters` times from the pose
+    the previous steps reached, and sum the steps: the target a perfect learner would
+    need to land each frame on its stage's ground truth, Levenberg-Marquardt damped.
+
+    Args:
+        skeleton: the skeleton.
+        target: "full" or "stage" (`JointResidual`).
+        damping: the Levenberg-Marquardt factor.
+        gn_iters: Gauss-Newton steps summed into the target (several follow the arc of
+            a large rotation instead of its tangent).
+        gn_prior: what the damping pulls each step towards: "zero" (Levenberg-Marquardt)
+            or "truth" (the angle residual `q* - q` of the stage's DOF). They differ where
+            the joints cannot see a DOF (a straight arm's twist): "zero" leaves it where it
+            is, "truth" moves it to its true value, which the next joint's bend needs.
+        feature_frame: see `Objective`.
+    """
+
+    name = "gauss_newton"
+
+    def __init__(self, skeleton: Skeleton, target: str = "full", damping: float = 0.1, gn_iters: int = 1,
+                 gn_prior: str = "zero", feature_frame: str = "joint") -> None:
+        super().__init__(skeleton, target, feature_frame)
         if gn_prior not in GN_PRIORS:
             raise ValueError(f"gn_prior must be one of {GN_PRIORS}, got {gn_prior!r}")
         self.gn_prior = gn_prior
@@ -425,23 +498,15 @@ class PoseGradient(Objective):
             raise ValueError(f"gn_iters must be an integer >= 1, got {gn_iters!r}")
         self.damping = float(damping)
         self.gn_iters = gn_iters
-        if precondition not in PRECONDITIONERS:
-            raise ValueError(f"precondition must be one of {PRECONDITIONERS}, got {precondition!r}")
-        if target not in TARGETS:
-            raise ValueError(f"target must be one of {TARGETS}, got {target!r}")
-        self.precondition = precondition
-        self.target_mode = target
 
-    def gradient(self, state: Tensor, bones: Tensor, gt_joints: Tensor) -> Tensor:
-        """Full negative gradient -(dJ/dq)^T (J(q) - J*): (B, 38), via `jacobian_t`."""
-        res = self.skeleton.joints(state, bones) - gt_joints
-        return -self.skeleton.jacobian_t(state, bones, res)
-
-    def gauss_newton(self, state: Tensor, bones: Tensor, gt_joints: Tensor, dims: Tensor,
-                     chunk: int = 4096, prior: Optional[Tensor] = None) -> Tensor:
-        """Damped Gauss-Newton step on `dims` per frame: (B, D), float64 solve.
+    def step(self, state: Tensor, bones: Tensor, gt_joints: Tensor, dims: Tensor,
+             chunk: int = 4096, prior: Optional[Tensor] = None) -> Tensor:
+        """One damped Gauss-Newton step on `dims` per frame: (B, D), float64 solve.
 
         Args:
+            state: (B, 38) poses. bones: (n_bones,) or (B, n_bones). gt_joints: (B, J, 3)
+                joints the residual is taken against. dims: (D,) the stage's DOF.
+            chunk: frames per Jacobian evaluation.
             prior: (B, D) step the damping term pulls towards (None: zero), i.e. the
                 minimiser of `|J_s dq + r|^2 + (dq - prior)^T Lambda (dq - prior)`.
         """
@@ -460,31 +525,18 @@ class PoseGradient(Objective):
             out[s: s + chunk] = damped_step(H, g, self.damping, p).to(state.dtype)
         return out
 
-    def stage_joints(self, state: Tensor, state_star: Tensor, bones: Tensor, dims: Tensor,
-                     gt_joints: Optional[Tensor] = None) -> Tensor:
-        """What the target's residual is taken against: `q^{s,*}`'s joints for
-        `target="stage"`, the true joints for "full"."""
-        if self.target_mode == "stage":
-            return super().stage_joints(state, state_star, bones, dims, gt_joints)
-        return self.skeleton.joints(state_star, bones) if gt_joints is None else gt_joints
-
     def target(self, state: Tensor, state_star: Tensor, bones: Tensor, dims: Tensor,
                gt_joints: Optional[Tensor] = None) -> Tensor:
         gt = self.stage_joints(state, state_star, bones, dims, gt_joints)
-        if self.precondition == "gauss_newton":
-            # several steps follow the arc of a large rotation instead of its tangent
-            total = torch.zeros(state.shape[0], dims.numel(), dtype=state.dtype)
-            for k in range(self.gn_iters):
-                cur = state if k == 0 else self.apply(state, dims, total)
-                prior = None
-                if self.gn_prior == "truth":
-                    prior = EulerResidual.residual(cur, state_star, dims)
-                total = total + self.gauss_newton(cur, bones, gt, dims, prior=prior)
-            return total
-        g = self.gradient(state, bones, gt)[:, dims]
-        if self.precondition == "jacobi":
-            g = g / self.jacobi_scale(state, bones, dims).clamp_min(1e-8).to(g.dtype)
-        return g
+        # several steps follow the arc of a large rotation instead of its tangent
+        total = torch.zeros(state.shape[0], dims.numel(), dtype=state.dtype)
+        for k in range(self.gn_iters):
+            cur = state if k == 0 else self.apply(state, dims, total)
+            prior = None
+            if self.gn_prior == "truth":
+                prior = EulerResidual.residual(cur, state_star, dims)
+            total = total + self.step(cur, bones, gt, dims, prior=prior)
+        return total
 
 
 class EulerResidual(Objective):
@@ -561,17 +613,35 @@ class JointPosition(Objective):
 def make_objective(name: str, skeleton: Skeleton, precondition: str = "none", target: str = "full",
                    damping: float = 0.1, gn_iters: int = 1, gn_prior: str = "zero",
                    feature_frame: str = "joint", group_joints: str = "moved") -> Objective:
-    """The objective called `name` (one of `OBJECTIVES`); `precondition`, `target`,
-    `damping`, `gn_iters` and `gn_prior` apply to pose_gradient, `feature_frame` to the
-    angle objectives (joint_position always indexes by the root-aligned frame),
-    `group_joints` to joint_position."""
+    """The objective called `name` (one of `OBJECTIVES`).
+
+    Args:
+        name: "pose_gradient", "gauss_newton", "joint_position" or "euler".
+        skeleton: the skeleton.
+        precondition: pose_gradient only ("none" or "jacobi"); every other objective
+            refuses anything but "none", which it ignores.
+        target: pose_gradient and gauss_newton: "full" or "stage".
+        damping, gn_iters, gn_prior: gauss_newton only.
+        feature_frame: the angle objectives (joint_position always indexes by the
+            root-aligned frame).
+        group_joints: joint_position only.
+
+    Raises:
+        ValueError: an unknown name or a bad setting.
+    """
+    if name not in OBJECTIVES:
+        raise ValueError(f"unknown objective {name!r}; expected one of {list(OBJECTIVES)}")
     if name == "pose_gradient":
-        return PoseGradient(skeleton, precondition, target, damping, gn_iters, gn_prior, feature_frame)
+        return PoseGradient(skeleton, precondition, target, feature_frame)
+    if precondition != "none":
+        # a precondition that silently does nothing would hide a misnamed objective
+        raise ValueError(f"precondition applies to objective 'pose_gradient' only; got {precondition!r} with "
+                         f"objective {name!r}")
+    if name == "gauss_newton":
+        return GaussNewton(skeleton, target, damping, gn_iters, gn_prior, feature_frame)
     if name == "euler":
         return EulerResidual(skeleton, feature_frame)
-    if name == "joint_position":
-        return JointPosition(skeleton, group_joints)
-    raise ValueError(f"unknown objective {name!r}; expected one of {list(OBJECTIVES)}")
+    return JointPosition(skeleton, group_joints)
 
 
 def step_loss(objective: Objective, state: Tensor, dims: Tensor, direction: Tensor, gt_joints: Tensor,

@@ -504,7 +504,7 @@ class FastCascade(nn.Module):
     @torch.jit.unused
     def from_model(cls, model: nn.Module, small_batch: int = DEFAULT_SMALL_BATCH, fuse: bool = True,
                    block_depth: Optional[int] = None, person_min_points: Optional[int] = None) -> "FastCascade":
-        """Re-pack a trained `CascadedPoseRegressor` (pose_gradient or euler objective).
+        """Re-pack a trained `CascadedPoseRegressor` (gauss_newton, pose_gradient or euler objective).
 
         Args:
             model: the eager model.
@@ -520,8 +520,8 @@ class FastCascade(nn.Module):
         """
         if model.objective == "joint_position":
             raise RuntimeBuildError("the joint_position objective's state is joint positions, not q; FastCascade "
-                                    "supports pose_gradient and euler models (export scripts the eager model "
-                                    "for joint_position)")
+                                    "supports gauss_newton, pose_gradient and euler models (export scripts the "
+                                    "eager model for joint_position)")
         skel = model.skeleton
         self = cls()
         self.height, self.width = int(model.height), int(model.width)

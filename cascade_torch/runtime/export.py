@@ -126,10 +126,11 @@ class EagerExport(nn.Module):
 
 
 def build_module(model: nn.Module, small_batch: int = 8, fuse: bool = True) -> nn.Module:
-    """The eager module to script: `FastCascade` (pose_gradient / euler) or `EagerExport`."""
+    """The eager module to script: `FastCascade` (the angle objectives: gauss_newton,
+    pose_gradient, euler) or `EagerExport` (joint_position)."""
     from .compile import FastCascade
 
-    if getattr(model, "objective", "pose_gradient") == "joint_position":
+    if getattr(model, "objective", None) == "joint_position":
         return EagerExport(model)
     return FastCascade.from_model(model, small_batch=small_batch, fuse=fuse)
 
@@ -182,7 +183,7 @@ def metadata(model: nn.Module, module: nn.Module, checkpoint: Optional[Path], ch
     meta: Dict[str, Any] = {
         "format": EXPORT_FORMAT, "format_version": EXPORT_VERSION, "package_version": __version__,
         "torch_version": torch.__version__, "created_unix": int(time.time()),
-        "objective": getattr(model, "objective", "pose_gradient"),
+        "objective": getattr(model, "objective", None),
         "camera": dict(model.camera_dict),
         "dof_names": list(skel.dof_names), "joint_names": list(skel.joint_names),
         "bone_names": list(skel.bone_names), "default_bones": [float(v) for v in model.default_bones.tolist()],

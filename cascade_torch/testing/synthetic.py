@@ -1,13 +1,13 @@
 """A model of the paper's size with random forests, for timing without training data."""
 
-from typing import Any, Dict
+from typing import Any, Dict, Optional
 
 import torch
 
 
 def synthetic_model(root_stages: int = 5, torso_stages: int = 10, limb_stages: int = 5, n_trees: int = 16,
                     max_depth: int = 15, n_features: int = 400, n_samples: int = 20000, seed: int = 0,
-                    n_jobs: int = 1, objective: str = "pose_gradient", reuse: bool = True, step_scale: float = 0.02,
+                    n_jobs: int = 1, objective: Optional[str] = None, reuse: bool = True, step_scale: float = 0.02,
                     feature_mode: str = "depth_difference"):
     """A cascade of the requested size whose forests are fitted to random targets.
 
@@ -18,7 +18,8 @@ def synthetic_model(root_stages: int = 5, torso_stages: int = 10, limb_stages: i
     op counts, tree sizes and memory match a trained model of that size. With
     `reuse`, stages with the same output size share one fitted forest (faster to build);
     `step_scale` sets the size of the leaf values (radians / metres); `feature_mode` is the
-    stages' feature definition (see `features.combine_probes`).
+    stages' feature definition (see `features.combine_probes`); `objective` is the name its
+    header records (None: the package default of conf/model/cascade.yaml).
 
     Returns:
         `CascadedPoseRegressor` (Kinect v2 camera).
@@ -33,12 +34,12 @@ def synthetic_model(root_stages: int = 5, torso_stages: int = 10, limb_stages: i
 
     skel = Skeleton.default()
     # The light initialisation (stride 4, 256 points) every timing of the synthetic model was made with.
-    cfg = CascadeConfig(objective=objective, root_stages=root_stages, torso_stages=torso_stages,
-                        limb_stages=limb_stages, n_features=n_features, seed=seed, init_bandwidth=0.1, init_stride=4,
-                        init_points=256)
+    named = {} if objective is None else {"objective": objective}
+    cfg = CascadeConfig(root_stages=root_stages, torso_stages=torso_stages, limb_stages=limb_stages,
+                        n_features=n_features, seed=seed, init_bandwidth=0.1, init_stride=4, init_points=256, **named)
     init = {"bandwidth": cfg.init_bandwidth, "iters": cfg.init_iters, "stride": cfg.init_stride,
             "n_points": cfg.init_points}
-    model = CascadedPoseRegressor(Camera.kinect_v2(), objective, skel, init=init,
+    model = CascadedPoseRegressor(Camera.kinect_v2(), cfg.objective, skel, init=init,
                                   config=dict(cfg.to_dict(), synthetic="random forests for timing only"))
     rng = np.random.default_rng(seed)
     cache: Dict[int, Any] = {}

@@ -88,8 +88,14 @@ ADDED_KEYS: Dict[str, Any] = {
 def _config_diff(a: Mapping[str, Any], b: Mapping[str, Any]) -> List[str]:
     """Dotted keys whose values differ between two resolved configs, ignoring run-only keys.
 
-    `a` is the older config: a key of `ADDED_KEYS` it lacks counts as its listed value.
+    `a` is the older config: a key of `ADDED_KEYS` it lacks counts as its listed value, and
+    its objective is named as today (`model.cascade.migrate_objective`).
     """
+    from ..model.cascade import migrate_objective
+
+    model = a.get("model")
+    if isinstance(model, Mapping) and isinstance(model.get("cascade"), Mapping):
+        a = {**a, "model": {**model, "cascade": migrate_objective(dict(model["cascade"]))}}
     fa = {k: v for k, v in _flat(a).items() if k.split(".")[0] not in _RESUME_FREE}
     fb_keys = _flat(b)
     fa.update({k: v for k, v in ADDED_KEYS.items() if k not in fa and k in fb_keys})

@@ -7,9 +7,11 @@ defaults:
 
 cascade:
   _target_: cascade_torch.model.cascade.CascadeConfig
-  # pose_gradient (the paper's, Eq. 3), joint_position (Sun et al. 2015: no kinematic
-  # model) or euler (angle residual q* - q).
-  objective: pose_gradient
+  # gauss_newton (damped Gauss-Newton steps towards the stage's joints: measured best of
+  # the joint-error targets; called pose_gradient with precondition gauss_newton before),
+  # pose_gradient (the paper's Eq. 3 gradient), joint_position (Sun et al. 2015: no
+  # kinematic model) or euler (angle residual q* - q).
+  objective: gauss_newton
   # Features sampled per stage (Eq. 6-7); 50 % unary by default.
   n_features: 400
   # The limbs' probe-ball radius of Eq. 8, metres (paper: 100 mm); root and torso scale it up.
@@ -21,7 +23,7 @@ cascade:
   # How a probe's canonical offset reaches the camera frame (angle objectives): "joint"
   # (the joint's world transform, Eq. 7) or "root" (the root's rotation at the joint's
   # position, as joint_position's root-aligned frame). Measured on +exp=mocap2v
-  # (pose_gradient, gn_prior=truth, gn_damping=0.1): root 5.47 cm against joint 4.90 cm
+  # (gauss_newton, gn_prior=truth, gn_damping=0.1): root 5.47 cm against joint 4.90 cm
   # validation error after 29 of 35 stages.
   feature_frame: joint
   unary_fraction: 0.5
@@ -34,23 +36,25 @@ cascade:
   # are clamped to +-feature_clip metres.
   feature_mode: relative
   feature_clip: 0.5
-  # "gauss_newton" (per-frame damped Gauss-Newton step: better conditioned, measured
-  # best), "jacobi", or "none" (the raw gradient of Eq. 3, the paper verbatim).
-  precondition: gauss_newton
-  # Damped Gauss-Newton steps summed into each target and their Levenberg-Marquardt
-  # damping (measured on the shared mocap at 2/3/2 stages: 5 steps at 0.01 beat 1 at 0.1).
+  # pose_gradient only: "none" (the raw gradient of Eq. 3, the paper verbatim) or "jacobi"
+  # (each DOF's gradient divided by the batch mean of its diag(J^T J)); other objectives
+  # need "none".
+  precondition: none
+  # gauss_newton: damped Gauss-Newton steps summed into each target and their
+  # Levenberg-Marquardt damping (measured on the shared mocap at 2/3/2 stages: 5 steps at
+  # 0.01 beat 1 at 0.1); gn_damping also damps the leaf steps of leaf_fit=joint.
   gn_iters: 5
   gn_damping: 0.01
-  # What that damping pulls towards: "zero" (Levenberg-Marquardt) or "truth" (q* - q of
+  # What gauss_newton's damping pulls towards: "zero" (Levenberg-Marquardt) or "truth" (q* - q of
   # the stage's DOF, which fixes the twists the joints cannot see, e.g. of a straight arm).
   gn_prior: zero
-  # Ground truth of the pose-gradient target: "stage" (the stage's own q^{s,*} of
+  # Ground truth of the gauss_newton and pose_gradient targets: "stage" (the stage's own q^{s,*} of
   # Algorithm 1, line 3) or "full"; the line search minimises Eq. 4 against the true
   # joints ("full": the training loss never increases) or the stage's ground truth ("stage").
   target: stage
   line_search_loss: full
   # "joint_metric": scale each target column by how far a unit of its DOF moves the
-  # joints before fitting (measured: 12.3 -> 10.9 cm pose_gradient, 8.0 cm euler on the
+  # joints before fitting (measured: 12.3 -> 10.9 cm gauss_newton, 8.0 cm euler on the
   # shared mocap at 2/3/2 stages); "none": raw units, the paper verbatim.
   target_weight: joint_metric
   # "oob": move the training poses with out-of-bag predictions (what the forest does on

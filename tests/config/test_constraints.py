@@ -99,3 +99,88 @@ def test_resume_of_a_run_checkpointed_before_keys_were_added():
     assert _config_diff({"model": {"cascade": {"n_features": 3, "feature_mode": "depth_difference"}}}, new) == \
         ["model.cascade.feature_mode"]
     assert "model.cascade.feature_mode" in ADDED_KEYS
+
+
+# ------------------------------------------------------------- the gauss_newton objective
+def test_the_objective_names_and_where_precondition_applies():
+    from cascade_torch.config.validate import check_cascade
+    from cascade_torch.model.cascade import CascadeConfig
+
+    assert CASCADE["objective"][0].choices == ("pose_gradient", "gauss_newton", "joint_position", "euler")
+    assert CASCADE["precondition"][0].choices == ("none", "jacobi")
+    assert cascade_defaults()["objective"] == "gauss_newton" and cascade_defaults()["precondition"] == "none"
+    for precondition in ("none", "jacobi"):  # Eq. 3 verbatim and its diagonal scaling
+        assert CascadeConfig(objective="pose_gradient", precondition=precondition).precondition == precondition
+    # the old spelling of the damped Gauss-Newton target says what to write instead
+    with pytest.raises(ConfigError, match=r"^CascadeConfig\.precondition: expected one of \['none', 'jacobi'\], "
+                                          r"got 'gauss_newton'; .*use objective=gauss_newton"):
+        CascadeConfig(objective="pose_gradient", precondition="gauss_newton")
+    with pytest.raises(ConfigError, match=r"^model\.cascade\.precondition: .*use objective=gauss_newton"):
+        check_cascade({"model": {"cascade": {"objective": "pose_gradient", "precondition": "gauss_newton"}}})
+    # a precondition no objective but pose_gradient reads is refused, not ignored
+    for objective in ("gauss_newton", "euler", "joint_position"):
+        with pytest.raises(ConfigError, match=f"^CascadeConfig.precondition: 'jacobi' scales objective=pose_gradient"
+                                              f"'s gradient only, got objective={objective}; set precondition=none"):
+            CascadeConfig(objective=objective, precondition="jacobi")
+
+
+def _write_with_header(path, header, tensors) -> None:
+    """A model file as `save` writes it, with `header` (checksum included) as given."""
+    from safetensors.torch import save_file
+
+    from cascade_torch.io.integrity import tensors_sha256
+    from cascade_torch.model.cascade import CHECKSUM_KEY, _canonical_header
+
+    header = {k: v for k, v in header.items() if k != CHECKSUM_KEY}
+    header[CHECKSUM_KEY] = tensors_sha256(tensors, _canonical_header(header))
+    save_file(tensors, str(path), metadata={"cascade_torch": json.dumps(header)})
+
+
+def test_an_old_pose_gradient_gauss_newton_file_loads_as_gauss_newton_and_predicts_the_same(tmp_path):
+    from safetensors import safe_open
+
+    from cascade_torch.model.cascade import CascadedPoseRegressor, migrate_header, migrate_objective
+    from cascade_torch.testing.synthetic import synthetic_model
+
+    m = synthetic_model(1, 1, 1, n_trees=2, max_depth=4, n_features=16, n_samples=200, seed=7, step_scale=0.3)
+    assert m.objective == "gauss_newton" and m.config_dict["precondition"] == "none"
+    m.save(tmp_path / "new.safetensors")
+    with safe_open(str(tmp_path / "new.safetensors"), framework="pt") as f:
+        h, t = json.loads(f.metadata()["cascade_torch"]), {k: f.get_tensor(k) for k in f.keys()}
+    depth = torch.full((2, m.height, m.width), 4.0)
+    depth[:, 60:380, 200:320] = 2.5
+    q, J = m(depth)
+    assert not torch.equal(q, m.initial(depth)[0])  # the stages move the pose
+
+    # as the code before `gauss_newton` had its name wrote the package default
+    old = {**h, "objective": "pose_gradient",
+           "config": {**h["config"], "objective": "pose_gradient", "precondition": "gauss_newton"}}
+    _write_with_header(tmp_path / "old.safetensors", old, t)
+    loaded = CascadedPoseRegressor.load(tmp_path / "old.safetensors")  # the checksum of the file as written
+    assert loaded.objective == "gauss_newton"
+    assert (loaded.config_dict["objective"], loaded.config_dict["precondition"]) == ("gauss_newton", "none")
+    q2, J2 = loaded(depth)
+    assert torch.equal(q2, q) and torch.equal(J2, J)
+    assert loaded.header()["objective"] == "gauss_newton"  # saved again: today's name
+    assert old["objective"] == "pose_gradient" and migrate_header(old) is not old  # a copy
+
+    # pose_gradient with "none" or "jacobi" was Eq. 3 then and is now; other objectives never read precondition
+    for objective, precondition, want in (("pose_gradient", "none", ("pose_gradient", "none")),
+                                          ("pose_gradient", "jacobi", ("pose_gradient", "jacobi")),
+                                          ("euler", "gauss_newton", ("euler", "none")),
+                                          ("joint_position", "jacobi", ("joint_position", "none")),
+                                          ("gauss_newton", "none", ("gauss_newton", "none"))):
+        out = migrate_header({**h, "objective": objective,
+                              "config": {**h["config"], "objective": objective, "precondition": precondition}})
+        assert (out["objective"], out["config"]["objective"], out["config"]["precondition"]) == (want[0], *want)
+    assert migrate_objective({"n_features": 3}) == {"n_features": 3}  # nothing to rename
+
+
+def test_resume_of_a_run_checkpointed_as_pose_gradient_gauss_newton():
+    from cascade_torch.training.train import _config_diff
+
+    old = {"model": {"cascade": {"objective": "pose_gradient", "precondition": "gauss_newton", "gn_iters": 5}}}
+    new = {"model": {"cascade": {"objective": "gauss_newton", "precondition": "none", "gn_iters": 5}}}
+    assert _config_diff(old, new) == []
+    eq3 = {"model": {"cascade": {"objective": "pose_gradient", "precondition": "none", "gn_iters": 5}}}
+    assert _config_diff(old, eq3) == ["model.cascade.objective"]  # Eq. 3 is another computation

@@ -203,6 +203,19 @@ def test_resume_is_bit_identical(data, tmp_path):
     with pytest.raises(CheckpointError, match="config"):
         CascadeFitter(_cfg(seed=6, root_stages=2, torso_stages=1, limb_stages=0, n_features=60,
                            max_train_samples=150), _learner(), train, val).load_state_dict(sd)
+    # a state saved before gauss_newton had its name (pose_gradient + precondition gauss_newton)
+    assert cfg.objective == "gauss_newton"
+    named_then = {"objective": "pose_gradient", "precondition": "gauss_newton"}
+    header = json.loads(sd["model_header"])
+    header = {**header, "objective": "pose_gradient", "config": {**header["config"], **named_then}}
+    old = {**sd, "config": {**sd["config"], **named_then}, "model_header": json.dumps(header)}
+    again = CascadeFitter(cfg, _learner(), train, val)
+    again.load_state_dict(old)
+    assert again.model.objective == "gauss_newton"
+    while not again.done:
+        again.fit_stage()
+    c = again.model.tensors()
+    assert c.keys() == a.keys() and all(torch.equal(a[k], c[k]) for k in a)
 
 
 @pytest.mark.parametrize("objective", ["joint_position", "euler"])
@@ -223,8 +236,8 @@ def test_other_objectives_train_and_script(data, objective):
 
 def test_paper_verbatim_variant(data, tmp_path):
     train, val = data
-    cfg = _cfg(precondition="none", target="full", feature_mode="depth_difference", init_pose="a_pose",
-               root_stages=1, torso_stages=1, limb_stages=1)
+    cfg = _cfg(objective="pose_gradient", precondition="none", target="full", target_weight="none",
+               feature_mode="depth_difference", init_pose="a_pose", root_stages=1, torso_stages=1, limb_stages=1)
     fitter = CascadeFitter(cfg, _learner(), train, val)
     assert torch.equal(fitter.model.a_pose, Skeleton.default().a_pose())
     e0 = fitter._errors(fitter._val)["mean_joint_error_cm"]
@@ -257,7 +270,7 @@ def test_stage_line_search_variant(data):
         _cfg(line_search_loss="both")
 
 
-@pytest.mark.parametrize("objective", ["pose_gradient", "euler"])
+@pytest.mark.parametrize("objective", ["gauss_newton", "euler"])
 def test_joint_metric_weights_and_out_of_bag_updates(data, objective):
     """The learner sees targets scaled by the joint metric, the model predicts in the
     original units, and out-of-bag updates keep the loss monotone."""

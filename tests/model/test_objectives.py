@@ -1,13 +1,13 @@
-"""Tests of cascade_torch.objectives: Eq. 3 vs autograd of Eq. 2, line search, the three objectives."""
+"""Tests of cascade_torch.objectives: Eq. 3 vs autograd of Eq. 2, line search, the four objectives."""
 
 import math
 
 import pytest
 import torch
 
-from cascade_torch.model.objectives import (OBJECTIVES, EulerResidual, JointPosition, LineSearchError, PoseGradient,
-                                      joints_moved_by, line_search, make_objective, root_aligned_frame, step_loss,
-                                      wrap_angle)
+from cascade_torch.model.objectives import (OBJECTIVES, EulerResidual, GaussNewton, JointPosition, LineSearchError,
+                                            PoseGradient, joints_moved_by, line_search, make_objective,
+                                            root_aligned_frame, step_loss, wrap_angle)
 from cascade_torch.skeleton.definition import Skeleton
 
 
@@ -26,9 +26,28 @@ def _poses(skel, n, seed, dtype=torch.float64):
 
 
 def test_registry():
-    assert OBJECTIVES == ("pose_gradient", "joint_position", "euler")
+    assert OBJECTIVES == ("pose_gradient", "gauss_newton", "joint_position", "euler")
+    skel = Skeleton.default()
+    kinds = {"pose_gradient": PoseGradient, "gauss_newton": GaussNewton, "joint_position": JointPosition,
+             "euler": EulerResidual}
+    for name in OBJECTIVES:
+        obj = make_objective(name, skel)
+        assert type(obj) is kinds[name] and obj.name == name  # each name says what it computes
     with pytest.raises(ValueError, match="unknown objective"):
-        make_objective("quaternion", Skeleton.default())
+        make_objective("quaternion", skel)
+
+
+def test_precondition_belongs_to_pose_gradient_only(skel):
+    """The damped Gauss-Newton step is no scaling of Eq. 3: pose_gradient refuses it,
+    and no other objective takes a precondition it would not read."""
+    with pytest.raises(ValueError, match="objective 'gauss_newton' now"):
+        PoseGradient(skel, "gauss_newton")
+    with pytest.raises(ValueError, match="objective 'gauss_newton' now"):
+        make_objective("pose_gradient", skel, precondition="gauss_newton")
+    for name in ("gauss_newton", "euler", "joint_position"):
+        with pytest.raises(ValueError, match="pose_gradient' only"):
+            make_objective(name, skel, precondition="jacobi")
+    assert make_objective("pose_gradient", skel, precondition="jacobi").precondition == "jacobi"
 
 
 @pytest.mark.parametrize("group", ["root", "torso", "left_arm", "right_leg"])
@@ -68,12 +87,12 @@ def test_gauss_newton_target(skel):
     q_star[:, dims] += 1e-4 * torch.randn(3, dims.numel(), generator=torch.Generator().manual_seed(0),
                                           dtype=torch.float64)
     # undamped, for a small error on the stage's DOF only: the step recovers it
-    obj = PoseGradient(skel, "gauss_newton", "stage", damping=0.0)
+    obj = GaussNewton(skel, "stage", damping=0.0)
     y = obj.target(q, q_star, bones, dims)
     assert torch.allclose(y, (q_star - q)[:, dims], rtol=0.0, atol=3e-6)  # 3 % of the 1e-4 error
     # damped: the Levenberg-Marquardt system, solved per frame
     q_star2 = q + 0.05
-    obj = PoseGradient(skel, "gauss_newton", "full", damping=0.1)
+    obj = GaussNewton(skel, "full", damping=0.1)
     y = obj.target(q, q_star2, bones, dims)
     jac = skel.jacobian(q, bones)[:, :, dims]
     r = (skel.joints(q, bones) - skel.joints(q_star2, bones)).reshape(3, -1, 1)
@@ -81,19 +100,21 @@ def test_gauss_newton_target(skel):
     d = torch.diagonal(H, dim1=1, dim2=2)
     H = H + torch.diag_embed(0.1 * (d + d.mean(1, keepdim=True)))
     assert torch.allclose(y, torch.linalg.solve(H, -jac.transpose(1, 2) @ r).squeeze(-1), rtol=1e-8)
-    with pytest.raises(ValueError, match="target"):
-        PoseGradient(skel, target="global")
+    for cls in (PoseGradient, GaussNewton):
+        with pytest.raises(ValueError, match="target"):
+            cls(skel, target="global")
 
 
-def test_stage_target_points_at_the_stage_truth(skel):
+@pytest.mark.parametrize("cls", [PoseGradient, GaussNewton])
+def test_stage_target_points_at_the_stage_truth(skel, cls):
     q, q_star = _poses(skel, 4, 5)
     bones = skel.default_bones().double()
     dims = torch.tensor(skel.groups["root"])
-    obj = PoseGradient(skel, target="stage")
+    obj = cls(skel, target="stage")
     local = q.clone()
     local[:, dims] = q_star[:, dims]
     y = obj.target(q, q_star, bones, dims)
-    ref = PoseGradient(skel).target(q, local, bones, dims)
+    ref = cls(skel).target(q, local, bones, dims)
     assert torch.allclose(y, ref)
 
 
@@ -212,7 +233,7 @@ def test_root_feature_frame(skel):
     q[:, 3:6] = torch.tensor([[0.2, 0.7, -0.1], [0.0, -1.2, 0.3]], dtype=torch.float64)
     q[:, 20] = 0.9  # bend a limb: its joint frames turn, the root's do not
     R, p = skel.frames(q, bones)
-    for name in ("euler", "pose_gradient"):
+    for name in ("euler", "pose_gradient", "gauss_newton"):
         Rr, pr = make_objective(name, skel, feature_frame="root").frames(q, bones)
         assert torch.equal(pr, p) and torch.equal(Rr, R[:, :1].expand_as(R))
         Rj, _ = make_objective(name, skel).frames(q, bones)
@@ -241,7 +262,7 @@ def test_gauss_newton_ignores_dof_the_joints_cannot_see(skel):
     q_star[:, skel.dof_names.index("upperback_rx")] += 0.1
     bones = skel.default_bones().double()
     dims = torch.tensor(skel.groups["torso"])
-    obj = PoseGradient(skel, precondition="gauss_newton", target="stage", damping=0.01, gn_iters=5)
+    obj = GaussNewton(skel, target="stage", damping=0.01, gn_iters=5)
     y = obj.target(q, q_star, bones, dims)
     col = dims.tolist().index(head_ry)
     assert y[:, col].abs().max() < 1e-3
@@ -260,13 +281,12 @@ def test_gauss_newton_truth_prior_recovers_what_the_joints_cannot_see(skel):
     q_star[:, skel.dof_names.index("upperback_rx")] += 0.1
     bones = skel.default_bones().double()
     dims = torch.tensor(skel.groups["torso"])
-    zero = PoseGradient(skel, "gauss_newton", "stage", damping=0.01, gn_iters=5).target(q, q_star, bones, dims)
-    truth = PoseGradient(skel, "gauss_newton", "stage", damping=0.01, gn_iters=5,
-                         gn_prior="truth").target(q, q_star, bones, dims)
+    zero = GaussNewton(skel, "stage", damping=0.01, gn_iters=5).target(q, q_star, bones, dims)
+    truth = GaussNewton(skel, "stage", damping=0.01, gn_iters=5, gn_prior="truth").target(q, q_star, bones, dims)
     col = dims.tolist().index(head_ry)
     assert torch.allclose(truth[:, col], torch.full((8,), 0.5, dtype=truth.dtype), atol=1e-3)
     ub = dims.tolist().index(skel.dof_names.index("upperback_rx"))
     assert torch.allclose(truth[:, ub], torch.full((8,), 0.1, dtype=truth.dtype), atol=1e-3)
     assert (truth[:, ub] - 0.1).abs().max() <= (zero[:, ub] - 0.1).abs().max() + 1e-9
     with pytest.raises(ValueError, match="gn_prior"):
-        PoseGradient(skel, gn_prior="previous")
+        GaussNewton(skel, gn_prior="previous")
