@@ -81,8 +81,9 @@ OBJECTIVES: Dict[str, Tuple[str, Tuple[str, ...]]] = {
     "pose_gradient_eq3": ("Eq. 3 verbatim: raw pose gradient, one step size per stage, raw units",
                           ("model.cascade.objective=pose_gradient", "model.cascade.precondition=none",
                            "model.cascade.target_weight=none", "model.cascade.body_stages=0")),
-    "pose_gradient": ("the package's pose gradient: 5 damped Gauss-Newton steps, joint-metric column weights",
-                      ("model.cascade.objective=pose_gradient", "model.cascade.body_stages=0")),
+    # the package's default objective (called pose_gradient with precondition=gauss_newton before it had a name)
+    "gauss_newton": ("the package's joint-error target: 5 damped Gauss-Newton steps, joint-metric column weights",
+                     ("model.cascade.objective=gauss_newton", "model.cascade.body_stages=0")),
     "euler": ("angle residual q* - q", ("model.cascade.objective=euler", "model.cascade.body_stages=0")),
     "headline": ("angle residual + 2 whole-body stages (the headline model)", HEADLINE),
     "joint_position": ("joint positions, root/torso stages move every joint (Sun et al. 2015)",
@@ -546,7 +547,7 @@ def write_report(scale: Scale, data_kind: str, command: str, runs: Dict[str, Dic
               "bone-length error (cm)", "stages", "training (s)"]
     _write_csv(figdir / "objectives.csv", header, obj_rows)
     e = {r[0]: float(r[2]) if r[2] != "-" else float("inf") for r in obj_rows}
-    angle = min(e["headline"], e["euler"], e["pose_gradient"])
+    angle = min(e["headline"], e["euler"], e["gauss_newton"])
 
     def holds(a: float, b: float) -> str:
         return "holds" if a < b else "does not hold"

@@ -33,6 +33,9 @@ data:
 
 model:
   cascade:
-    objective: pose_gradient
+    # the package's damped Gauss-Newton target (named pose_gradient, with the package's
+    # precondition=gauss_newton, when this experiment's figures were measured); the paper's
+    # Eq. 3 gradient is objective=pose_gradient precondition=none target_weight=none
+    objective: gauss_newton
     n_features: 400
     probe_radius: 0.1

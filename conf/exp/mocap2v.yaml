@@ -31,7 +31,7 @@ model:
   cascade:
     n_features: 1600
     # Measured on a 1-view, 2/3/2-stage version of this experiment (held-out clips):
-    # pose_gradient 9.36 cm, + 2 whole-body stages 8.56 cm, euler + 2 whole-body stages
+    # gauss_newton 9.36 cm, + 2 whole-body stages 8.56 cm, euler + 2 whole-body stages
     # 7.49 cm (joint_position 6.80 cm; with the angle objectives' hierarchy, 8.42 cm).
     objective: euler
     body_stages: 2
