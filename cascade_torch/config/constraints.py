@@ -8,8 +8,10 @@ one message form: ``KEY: expected FORM[, FORM] or FORM, got VALUE``. The start-u
 validation of every command (`config.validate`, `data.build`) and the classes that
 check their own arguments (`CascadeConfig`, `ForestLearner`/`fit_forest`/`FlatForest`,
 the body-part baseline) read these tables, so a range is written down once.
-Checks that tie several keys together (at least one stage; out-of-bag updates need a
-bootstrap forest) are the `*_rules` functions next to their table.
+Checks that tie several keys together (at least one stage; a precondition only for
+objective=pose_gradient; out-of-bag updates need a bootstrap forest) are the `*_rules`
+functions next to their table. A value that was once a choice (`Options.retired`) is refused
+with what to write instead.
 """
 
 from __future__ import annotations
