@@ -8,8 +8,10 @@ one message form: ``KEY: expected FORM[, FORM] or FORM, got VALUE``. The start-u
 validation of every command (`config.validate`, `data.build`) and the classes that
 check their own arguments (`CascadeConfig`, `ForestLearner`/`fit_forest`/`FlatForest`,
 the body-part baseline) read these tables, so a range is written down once.
-Checks that tie several keys together (at least one stage; out-of-bag updates need a
-bootstrap forest) are the `*_rules` functions next to their table.
+Checks that tie several keys together (at least one stage; a precondition only for
+objective=pose_gradient; out-of-bag updates need a bootstrap forest) are the `*_rules`
+functions next to their table. A value that was once a choice (`Options.retired`) is refused
+with what to write instead.
 """
 
 from __future__ import annotations
@@ -122,9 +124,14 @@ class Real:
 
 @dataclass(frozen=True)
 class Options:
-    """One of `choices` (compared with ==)."""
+    """One of `choices` (compared with ==).
+
+    `retired` pairs a value that was once a choice with what to write instead; it is
+    still refused, and the message says where it went.
+    """
 
     choices: Tuple[Any, ...]
+    retired: Tuple[Tuple[Any, str], ...] = ()
 
     def accepts(self, v: Any) -> bool:
         try:
@@ -134,6 +141,13 @@ class Options:
 
     def describe(self) -> str:
         return f"one of {list(self.choices)}"
+
+    def hint(self, v: Any) -> str:
+        """What replaces `v` if it is a retired choice, else ""."""
+        for old, instead in self.retired:
+            if isinstance(v, str) and v == old:
+                return instead
+        return ""
 
 
 @dataclass(frozen=True)
@@ -235,9 +249,12 @@ def describe(constraint: Constraint) -> str:
 
 
 def check_value(key: str, value: Any, constraint: Constraint, error: ErrorFactory = ConfigError) -> Any:
-    """Return `value` if `constraint` accepts it, else raise `error(key, "expected ..., got ...")`."""
+    """Return `value` if `constraint` accepts it, else raise `error(key, "expected ..., got ...")`
+    (followed by "; WHAT TO WRITE INSTEAD" for a retired choice of an `Options` form)."""
     if not accepts(constraint, value):
-        raise error(key, f"expected {describe(constraint)}, got {value!r}")
+        hints = [f.hint(value) for f in constraint if isinstance(f, Options)]
+        hint = next((h for h in hints if h), "")
+        raise error(key, f"expected {describe(constraint)}, got {value!r}" + (f"; {hint}" if hint else ""))
     return value
 
 
@@ -318,7 +335,10 @@ CASCADE: Dict[str, Constraint] = {
     "feature_mode": (Options(FEATURE_MODES),),
     "feature_frame": (Options(FEATURE_FRAMES),),
     "feature_clip": (Real(0.0, math.inf, "neither", unit=" metres"),),
-    "precondition": (Options(PRECONDITIONERS),),
+    "precondition": (Options(PRECONDITIONERS, retired=(
+        ("gauss_newton", "the damped Gauss-Newton target is an objective of its own now: use "
+                         "objective=gauss_newton (with precondition=none; precondition only scales "
+                         "objective=pose_gradient's Eq. 3 gradient)"),)),),
     "target": (Options(TARGETS),),
     "max_train_samples": (Int(1), None),
     "line_search_loss": (Options(LINE_SEARCH_LOSSES),),
@@ -482,12 +502,18 @@ BODY_PARTS: Dict[str, Constraint] = {
 
 # ------------------------------------------------------------------- cross-key rules
 def cascade_rules(values: Any, prefix: str = "", error: ErrorFactory = ConfigError) -> None:
-    """At least one stage in total (checked when the three counts are valid integers)."""
+    """At least one stage in total (checked when the stage counts are valid integers);
+    a precondition other than "none" only with objective=pose_gradient (the only one that reads it)."""
     counts = [lookup(values, k, 0) for k in ("root_stages", "torso_stages", "limb_stages", "body_stages",
                                                 "lead_body_stages")]
     if all(_is_int(c) for c in counts) and sum(counts) == 0:
         raise error(f"{prefix}.root_stages" if prefix else "root_stages",
                     "root_stages + torso_stages + limb_stages + body_stages must be >= 1, got 0")
+    objective, precondition = lookup(values, "objective", None), lookup(values, "precondition", "none")
+    if objective != "pose_gradient" and precondition != "none":
+        raise error(f"{prefix}.precondition" if prefix else "precondition",
+                    f"{precondition!r} scales objective=pose_gradient's gradient only, got objective={objective}; "
+                    f"set precondition=none")
 
 
 def forest_rules(values: Any, prefix: str = "", error: ErrorFactory = ConfigError) -> None:
