@@ -21,14 +21,16 @@ from .protocol import (
                        RuntimeTables,
                        StageContext,
                        StageLearner,
+                       StageOOBLearner,
                        StageRegressor,
                        register_stage_regressor,
                        stage_regressor_class,
                        supports_oob,
                        supports_stage_context,
+                       supports_stage_oob,
 )
 
 __all__ = ["Learner", "OOBLearner", "StageRegressor", "RuntimeTables", "ForestTables", "LinearTables",
            "supports_oob", "register_stage_regressor", "stage_regressor_class", "FlatForest", "ForestError",
            "ForestLearner", "fit_forest", "LinearLearner", "LinearStageRegressor", "SoftTreeLearner", "StageContext",
-           "StageLearner", "supports_stage_context"]
+           "StageLearner", "supports_stage_context", "StageOOBLearner", "supports_stage_oob"]

@@ -9,7 +9,10 @@ instead of a squared error on ``Y`` (the soft trees of ``soft.py``) implements
 ``fit_stage(X, Y, seed, context)`` (``StageLearner``): the cascade then hands it a
 ``StageContext`` (the rows' current poses, the stage's DOF, bodies, the joints the
 stage aims at and the skeleton's kinematics). Learners without it (hard forests,
-ridge) are called exactly as before.
+ridge) are called exactly as before. A stage learner that can also give out-of-bag
+predictions (soft trees with ``bootstrap: true``) implements
+``fit_stage_oob(X, Y, seed, context)`` (``StageOOBLearner``), which the cascade's
+``state_update="oob"`` calls instead of ``fit_oob`` for it.
 
 A **stage regressor** is an ``nn.Module`` that scripts with ``torch.jit.script`` and
 whose ``forward(x (B, F) float32) -> (B, D) float32`` is the stage's direction. It
@@ -39,7 +42,7 @@ from ..ops.trees import TreeArrays
 
 __all__ = ["ForestTables", "LinearTables", "RuntimeTables", "StageRegressor", "Learner", "OOBLearner",
            "PartitionLearner", "supports_partition", "supports_oob", "Kinematics", "StageContext", "StageLearner",
-           "supports_stage_context", "register_stage_regressor", "stage_regressor_class", "stage_regressor_kinds"]
+           "supports_stage_context", "StageOOBLearner", "supports_stage_oob", "register_stage_regressor", "stage_regressor_class", "stage_regressor_kinds"]
 
 ArrayLike = Union[np.ndarray, Tensor]
 
@@ -197,6 +200,22 @@ class StageLearner(Learner, Protocol):
 def supports_stage_context(learner: Any) -> bool:
     """Whether ``learner`` implements ``fit_stage`` (``StageLearner``)."""
     return callable(getattr(learner, "fit_stage", None))
+
+
+@runtime_checkable
+class StageOOBLearner(StageLearner, Protocol):
+    """A ``StageLearner`` that also returns out-of-bag predictions of its training rows."""
+
+    def fit_stage_oob(self, X: ArrayLike, Y: ArrayLike, seed: int, context: StageContext
+                      ) -> Tuple[StageRegressor, Tensor]:
+        """Like ``fit_stage``, plus (N, D) float32 predictions of each row by the members that did not see it
+        (in the units of ``Y``, like the regressor's outputs)."""
+        ...
+
+
+def supports_stage_oob(learner: Any) -> bool:
+    """Whether ``learner`` implements ``fit_stage_oob`` (``StageOOBLearner``)."""
+    return callable(getattr(learner, "fit_stage_oob", None))
 
 
 # --------------------------------------------------------------------------- checkpoint kinds

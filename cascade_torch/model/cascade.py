@@ -62,6 +62,7 @@ from ..learners.protocol import (
     supports_oob,
     supports_partition,
     supports_stage_context,
+    supports_stage_oob,
 )
 from ..ops.foreground import foreground_points as grid_foreground_points
 from ..ops.foreground import grid_rays, mean_shift, person_found
@@ -193,7 +194,8 @@ class CascadeConfig:
         state_update: how the training poses move after a stage: "in_sample" (the
             fitted learner's predictions on its own training frames, Algorithm 1
             verbatim) or "oob" (each frame moved by the trees that did not see it,
-            `learners.forest.oob_predictions`, the same for the line search): deep trees
+            `learners.forest.oob_predictions`, or for soft trees with bootstrap their
+            `fit_stage_oob`; the same for the line search): deep trees
             nearly reproduce their training targets, so in-sample updates leave the
             training poses far closer to the truth than test poses at the same stage,
             and every later stage learns from residuals it will never meet at test time.
@@ -850,7 +852,8 @@ class CascadeFitter:
     Args:
         cfg: the `CascadeConfig`.
         learner: a `learners.protocol.Learner`: `fit(X (N, F), Y (N, D), seed=int) -> StageRegressor`
-            (e.g. `learners.forest.ForestLearner`); `state_update="oob"` needs an `OOBLearner`.
+            (e.g. `learners.forest.ForestLearner`); `state_update="oob"` needs an `OOBLearner`
+            (a `StageLearner` on an angle objective: a `StageOOBLearner`).
         train: `FrameSet` or `DepthDataset` (converted to compact crops).
         val: optional, likewise.
         skeleton: default `Skeleton.default()`.
@@ -1031,6 +1034,13 @@ class CascadeFitter:
                                  f"(fit_partition); got objective {obj.name!r} and {type(self.learner).__name__}: "
                                  f"set model.cascade.leaf_fit=target")
             reg, inbag = self.learner.fit_partition(Xf, Yf, seed=seed)
+        elif cfg.state_update == "oob" and supports_stage_context(self.learner) and obj.state_is_q:
+            if not supports_stage_oob(self.learner):
+                raise ValueError(f"CascadeConfig.state_update='oob' with a stage-context learner needs fit_stage_oob; "
+                                 f"{type(self.learner).__name__} has none: set state_update='in_sample' "
+                                 f"(model.cascade.state_update=in_sample)")
+            reg, oob = self.learner.fit_stage_oob(Xf, Yf, seed=seed,
+                                                  context=self._stage_context(tr, dims, rows, weight))
         elif cfg.state_update == "oob":
             if not supports_oob(self.learner):
                 raise ValueError(f"CascadeConfig.state_update='oob' needs a learner with fit_oob (a bootstrap "
@@ -1086,9 +1096,14 @@ class CascadeFitter:
                                 "n_features": len(spec), "n_outputs": int(dims.numel()),
                                 "train": self._errors(tr)}
         # a learner that reports on its own fit (soft trees: loss, hardening gap) adds scalars
-        for k, v in (getattr(self.learner, "last_fit", None) or {}).items():
+        fit_report = getattr(self.learner, "last_fit", None) or {}
+        for k, v in fit_report.items():
             if isinstance(v, (int, float)) and not isinstance(v, bool):
                 logs[f"learner_{k}"] = float(v)
+        if isinstance(fit_report.get("loss_curve_steps"), list) and isinstance(fit_report.get("loss_curve"), list):
+            # the fit's own loss at its steps, for the trainer's per-step curve (`training.trainer`)
+            logs["learner_curve"] = {"step": [int(i) for i in fit_report["loss_curve_steps"]],
+                                     "loss": [float(v) for v in fit_report["loss_curve"]]}
         if self._val is not None:
             t = time.perf_counter()
             v = self._val

@@ -19,7 +19,7 @@ from torch import Tensor
 from ..evaluation.scoring import evaluate_model, overlay_grid, thresholds_from
 from ..io.atomic import PathLike
 from ..learners.protocol import (Learner, OOBLearner, StageContext, StageLearner, StageRegressor, supports_oob,
-                                 supports_partition, supports_stage_context)
+                                 supports_partition, supports_stage_context, supports_stage_oob)
 
 log = logging.getLogger(__name__)
 
@@ -188,16 +188,18 @@ class _ReportingLearner:
 
     It forwards `fit(X, Y, seed)`; wrapping an `OOBLearner` gives a `_ReportingOOBLearner`,
     which forwards `fit_oob` too, and a `StageLearner` a `_ReportingStageLearner`, which
-    forwards `fit_stage` with the progress bar as the context's `progress` hook, so the
-    wrapper implements exactly the protocols of the learner it wraps. Results are the
+    forwards `fit_stage` with the progress bar as the context's `progress` hook (a
+    `StageOOBLearner`: `_ReportingStageOOBLearner`, `fit_stage_oob` and `fit_oob` as well), so
+    the wrapper implements exactly the protocols of the learner it wraps. Results are the
     wrapped learner's own.
     """
 
     def __new__(cls, learner: Learner, report: Callable[[str, int, int], None]) -> "_ReportingLearner":
-        if cls is _ReportingLearner and supports_oob(learner):
+        if cls is _ReportingLearner and supports_stage_context(learner):
+            # checked first: the cascade must still see fit_stage on a stage learner that has fit_oob too
+            cls = _ReportingStageOOBLearner if supports_stage_oob(learner) else _ReportingStageLearner
+        elif cls is _ReportingLearner and supports_oob(learner):
             cls = _ReportingPartitionLearner if supports_partition(learner) else _ReportingOOBLearner
-        elif cls is _ReportingLearner and supports_stage_context(learner):
-            cls = _ReportingStageLearner
         return super().__new__(cls)
 
     def __init__(self, learner: Learner, report: Callable[[str, int, int], None]) -> None:
@@ -247,13 +249,25 @@ class _ReportingStageLearner(_ReportingLearner):
         return self._reported(lambda: self.learner.fit_stage(X, Y, seed=seed, context=ctx), X, Y)
 
 
+class _ReportingStageOOBLearner(_ReportingStageLearner, _ReportingOOBLearner):
+    """`_ReportingLearner` of a `StageOOBLearner` (soft trees, which have `fit_oob` too)."""
+
+    learner: Any
+
+    def fit_stage_oob(self, X: Tensor, Y: Tensor, seed: int, context: StageContext
+                      ) -> Tuple[StageRegressor, Tensor]:
+        ctx = dataclasses.replace(context, progress=self.report)
+        return self._reported(lambda: self.learner.fit_stage_oob(X, Y, seed=seed, context=ctx), X, Y)
+
+
 def normalise_stage_logs(logs: Mapping[str, Any]) -> Dict[str, Any]:
     """The fitter's stage logs in the trainer's vocabulary (see `trainer.Trainer._scalars`).
 
     Output keys: stage, group, beta, loss_before, loss_after (mean Eq. 2 loss,
     m^2), train_error_cm / val_error_cm (mean joint error), train_group_error_cm
     / val_group_error_cm (error of the stage's own group), train_error_cm_by_group
-    / val_error_cm_by_group (group -> cm), line_search_evals, time_<phase>_s.
+    / val_error_cm_by_group (group -> cm), line_search_evals, time_<phase>_s, and for a learner
+    that reports its fit's loss curve (soft trees) learner_curve (`step`, `loss` lists).
     """
     out: Dict[str, Any] = {}
     group = logs.get("group")
@@ -271,6 +285,9 @@ def normalise_stage_logs(logs: Mapping[str, Any]) -> Dict[str, Any]:
         out[f"{split}_error_cm_by_group"] = dict(by_group)
     for phase, sec in (logs.get("seconds") or {}).items():
         out[f"time_{phase}_s"] = sec
+    if isinstance(logs.get("learner_curve"), Mapping):
+        # kept whole: the trainer logs it point by point (`learner/loss`) and re-logs it on resume
+        out["learner_curve"] = {k: list(v) for k, v in logs["learner_curve"].items()}
     for k, v in logs.items():
         if k not in out and k not in ("train", "val", "seconds") and isinstance(v, (int, float, str)):
             out[k] = v
