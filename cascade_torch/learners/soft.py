@@ -32,6 +32,19 @@ trees (a leaf above the full depth becomes a node that always goes left). Withou
 features are drawn uniformly, thresholds are the feature's value at a random row, and
 leaves start at zero.
 
+Bagging (``bootstrap: true``; what ``state_update="oob"`` needs): every tree is fitted
+alone, as a one-tree ensemble on the stage loss of its own output, over its own seeded
+bootstrap sample of the rows (``max_samples`` of them, drawn with replacement): its warm
+start, feature spreads, minibatches and re-linearisations see only those rows. The
+ensemble is the mean of the trees, as in a random forest, so a row's out-of-bag
+prediction (``fit_oob``, ``fit_stage_oob``) is the mean of the trees whose sample missed it
+(all trees for a row every sample drew, as ``forest.oob_predictions`` does) and is honest:
+no parameter that makes it was fitted on that row. The joint fit is not bagged this way on
+purpose: its trees are fitted as a team on the loss of their mean, so a tree that never saw
+row i still took its shape from trees that did, and the mean of a few team members is not
+the team's prediction (each tree alone is, under bagging). The price: ``n_trees`` separate
+re-linearisations over a bootstrap sample each, where the joint fit has one over all rows.
+
 Determinism: the fit runs single-threaded (``torch.set_num_threads(1)`` inside, restored
 after), every random draw comes from a generator seeded by ``seed``, and the number of
 steps is fixed, so the same inputs give the same forest bits whatever the caller's thread
@@ -42,6 +55,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
+import dataclasses
 from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, Dict, Iterator, List, Optional, Tuple, Union
 
@@ -49,13 +63,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..config.constraints import SOFT_TREES, check
+from ..config.constraints import SOFT_TREES, check, soft_rules
 from ..config.defaults import learner_defaults
 from ..ops.trees import ForestError, TreeArrays, soft_leaf_weights, soft_path_matrix
 from .forest import FlatForest, fit_forest
 from .protocol import StageContext
 
-__all__ = ["SoftTreeLearner", "SoftEnsemble", "heap_from_trees", "harden", "Adam", "single_thread"]
+__all__ = ["SoftTreeLearner", "SoftEnsemble", "heap_from_trees", "harden", "oob_mean", "Adam", "single_thread"]
 
 ArrayLike = Union[np.ndarray, Tensor]
 
@@ -300,6 +314,9 @@ class SoftTreeLearner:
         warm_start: initialise from a scikit-learn forest fitted on Y (``warm_kind``
             "random" or "extra", ``max_features``, ``min_samples_leaf``; ``n_jobs`` scikit-learn
             threads, which do not change the result).
+        bootstrap: fit every tree alone on its own bootstrap sample of ``max_samples`` rows
+            (a fraction in (0, 1], a count, or None for N), which gives out-of-bag predictions
+            (module docstring, "Bagging"); False: the joint fit on all rows.
         fk_loss: "gauss_newton" (re-linearised every ``relinearize_every`` steps) or "exact".
         damping: Levenberg-Marquardt penalty on the step (``_fk_model``; gauss_newton only).
         steps: soft Adam steps; hard_steps: leaf-only steps under hard routing after them.
@@ -318,6 +335,8 @@ class SoftTreeLearner:
     max_features: Union[float, int, str, None] = _default("max_features")
     min_samples_leaf: Union[int, float] = _default("min_samples_leaf")
     n_jobs: Optional[int] = _default("n_jobs")
+    bootstrap: bool = _default("bootstrap")
+    max_samples: Union[float, int, None] = _default("max_samples")
     fk_loss: str = _default("fk_loss")
     relinearize_every: int = _default("relinearize_every")
     damping: float = _default("damping")
@@ -335,16 +354,45 @@ class SoftTreeLearner:
     def __post_init__(self) -> None:
         # validate eagerly so a bad config fails when it is built, not after the data prep
         check(SOFT_TREES, asdict(self), error=_error)
+        soft_rules(asdict(self), error=_error)
         self.last_fit: Dict[str, Any] = {}
 
     # ------------------------------------------------------------------ protocol
     def fit(self, X: ArrayLike, Y: ArrayLike, seed: Optional[int] = None) -> FlatForest:
         """Soft trees on the squared error to (N, D) targets Y; returns the hardened forest."""
-        return self._fit(X, Y, seed, None)
+        return self._fit(X, Y, seed, None)[0]
+
+    def fit_oob(self, X: ArrayLike, Y: ArrayLike, seed: Optional[int] = None) -> Tuple[FlatForest, Tensor]:
+        """Like ``fit`` (``bootstrap`` must be on), plus the (N, D) float32 out-of-bag predictions of
+        the rows of X: each the mean of the hardened trees whose bootstrap sample missed the row."""
+        self._need_bootstrap()
+        forest, oob = self._fit(X, Y, seed, None, oob=True)
+        assert oob is not None
+        return forest, oob
 
     def fit_stage(self, X: ArrayLike, Y: ArrayLike, seed: Optional[int], context: StageContext) -> FlatForest:
         """Soft trees on the stage's joint loss through forward kinematics (``StageContext``);
         Y (N, D) is the objective's target, used by the warm start. Returns the hardened forest."""
+        self._check_context(X, Y, context)
+        return self._fit(X, Y, seed, context)[0]
+
+    def fit_stage_oob(self, X: ArrayLike, Y: ArrayLike, seed: Optional[int], context: StageContext
+                      ) -> Tuple[FlatForest, Tensor]:
+        """Like ``fit_stage`` (``bootstrap`` must be on), plus the (N, D) float32 out-of-bag predictions
+        (``learners.protocol.StageOOBLearner``), in the units of Y like the forest's outputs."""
+        self._need_bootstrap()
+        self._check_context(X, Y, context)
+        forest, oob = self._fit(X, Y, seed, context, oob=True)
+        assert oob is not None
+        return forest, oob
+
+    def _need_bootstrap(self) -> None:
+        if not self.bootstrap:
+            raise _error("bootstrap", "out-of-bag predictions need every tree fitted on its own bootstrap sample: "
+                                      "set bootstrap=true (learner.bootstrap=true), or use state_update=in_sample")
+
+    @staticmethod
+    def _check_context(X: ArrayLike, Y: ArrayLike, context: StageContext) -> None:
         n = _rows(X)
         for name in ("q", "bones", "target_joints"):
             got = tuple(getattr(context, name).shape)
@@ -354,28 +402,91 @@ class SoftTreeLearner:
         if context.output_scale.shape != (D,) or context.dofs.shape != (D,):
             raise ForestError(f"context.dofs {tuple(context.dofs.shape)} and output_scale "
                               f"{tuple(context.output_scale.shape)}: expected one entry per column of Y")
-        return self._fit(X, Y, seed, context)
 
     # ------------------------------------------------------------------ fitting
-    def _fit(self, X: ArrayLike, Y: ArrayLike, seed: Optional[int], ctx: Optional[StageContext]) -> FlatForest:
+    def _fit(self, X: ArrayLike, Y: ArrayLike, seed: Optional[int], ctx: Optional[StageContext],
+             oob: bool = False) -> Tuple[FlatForest, Optional[Tensor]]:
+        """The fit behind every protocol method: the hardened forest, and with ``oob`` its (N, D)
+        out-of-bag predictions (bagged fits only). Sets ``last_fit``."""
         x, y = _as_float(X, "X"), _as_float(Y, "Y")
         if x.shape[0] != y.shape[0] or x.shape[0] < 1:
             raise ForestError(f"X and Y: expected the same non-zero number of rows, got {x.shape[0]} and {y.shape[0]}")
         seed = int(self.seed if seed is None else seed)
         t0 = time.perf_counter()
+        predictions: Optional[Tensor] = None
         with single_thread():
-            ens = self._initial(x, y, seed)
-            curve, gap = self._optimise(ens, x, y, ctx, torch.Generator().manual_seed(seed))
-        forest = FlatForest(*_tree_lists(harden(ens)), x.shape[1], leaf_dtype=self.leaf_dtype,
-                            block_depth=self.block_depth)
-        self.last_fit = {"loss_curve": curve, "seconds": time.perf_counter() - t0, **_curve_summary(curve), **gap}
-        return forest
+            if self.bootstrap:
+                ens, inbag, curve, at, gap = self._fit_bagged(x, y, seed, ctx)
+            else:
+                ens = self._initial(x, y, seed, self.n_trees, bagged=False)
+                curve, at, gap = self._optimise(ens, x, y, ctx, torch.Generator().manual_seed(seed))
+            forest = FlatForest(*_tree_lists(harden(ens)), x.shape[1], leaf_dtype=self.leaf_dtype,
+                                block_depth=self.block_depth)
+            if self.bootstrap:
+                with torch.no_grad():
+                    per_tree = _per_tree(forest, x)
+                    if ctx is not None:
+                        # the ensemble on all rows, in-sample (its trees' own figures are over their bags)
+                        gap["final_error_cm"] = _fk_model(per_tree.mean(1).float(), ctx, False).error_cm()
+                    if oob:
+                        predictions = oob_mean(per_tree, inbag)
+                        if ctx is not None:
+                            gap["oob_error_cm"] = _fk_model(predictions, ctx, False).error_cm()
+        self.last_fit = {"loss_curve": curve, "loss_curve_steps": at, "seconds": time.perf_counter() - t0,
+                         **_curve_summary(curve), **gap}
+        return forest, predictions
 
-    def _initial(self, x: Tensor, y: Tensor, seed: int) -> SoftEnsemble:
-        T, d, D = self.n_trees, self.depth, y.shape[1]
+    def _fit_bagged(self, x: Tensor, y: Tensor, seed: int, ctx: Optional[StageContext]
+                    ) -> Tuple[SoftEnsemble, Tensor, List[float], List[int], Dict[str, float]]:
+        """Every tree alone on its own bootstrap sample (module docstring, "Bagging").
+
+        Returns:
+            the T trees, (N, T) int32 counts of how often tree t's sample drew row i, the
+            mean over the trees of their loss curves (each over its own sample's rows; the
+            trees re-linearise at the same steps), those steps, and the mean over the trees
+            of their hardening figures (``tree_error_cm``: a tree alone on its sample).
+        """
+        N, T = x.shape[0], self.n_trees
+        n = _bag_size(self.max_samples, N)
+        g = torch.Generator().manual_seed(seed)
+        # every sample and tree seed drawn first: tree t's rows do not depend on how the others fitted
+        bags = torch.randint(0, N, (T, n), generator=g)
+        seeds = torch.randint(0, 2 ** 31 - 1, (T,), generator=g).tolist()
+        inbag = torch.zeros(N, T, dtype=torch.int32)
+        trees: List[SoftEnsemble] = []
+        curves: List[List[float]] = []
+        gaps: List[Dict[str, float]] = []
+        at: List[int] = []
+        total = self.steps + self.hard_steps
+        for t in range(T):
+            bag = bags[t]
+            inbag[:, t] = torch.bincount(bag, minlength=N).to(torch.int32)
+            # the sample's distinct rows, and the sample as positions into them (repeats kept:
+            # minibatches draw a row as often as the bootstrap did)
+            rows, draw = torch.unique(bag, sorted=True, return_inverse=True)
+            sub = None if ctx is None else _context_rows(ctx, rows, t * total, T * total)
+            tree = self._initial(x[bag], y[bag], seeds[t], 1, bagged=True)
+            curve, at, gap = self._optimise(tree, x[rows], y[rows], sub, torch.Generator().manual_seed(seeds[t]),
+                                            draw)
+            trees.append(tree)
+            curves.append(curve)
+            gaps.append(gap)
+        ens = SoftEnsemble(torch.cat([e.feature for e in trees]), torch.cat([e.threshold for e in trees]),
+                           torch.cat([e.leaf for e in trees]))
+        mean_curve = [math.fsum(c[k] for c in curves) / T for k in range(len(at))]
+        gap = {k: math.fsum(gp[k] for gp in gaps) / T for k in gaps[0]}
+        if "final_error_cm" in gap:
+            gap["tree_error_cm"] = gap.pop("final_error_cm")
+        return ens, inbag, mean_curve, at, gap
+
+    def _initial(self, x: Tensor, y: Tensor, seed: int, n_trees: int, bagged: bool) -> SoftEnsemble:
+        """Starting trees from rows x, y (a bagged tree's: its bootstrap sample, repeats included,
+        which the warm start then fits without drawing another)."""
+        T, d, D = n_trees, self.depth, y.shape[1]
         if self.warm_start:
             hard = fit_forest(x, y, kind=self.warm_kind, n_trees=T, max_depth=d, max_features=self.max_features,
-                              min_samples_leaf=self.min_samples_leaf, n_jobs=self.n_jobs, seed=seed)
+                              min_samples_leaf=self.min_samples_leaf, n_jobs=self.n_jobs, seed=seed,
+                              bootstrap=False if bagged else None)
             return heap_from_trees(hard.runtime_tables().trees, d)
         g = torch.Generator().manual_seed(seed)
         I = 2 ** d - 1
@@ -385,16 +496,23 @@ class SoftTreeLearner:
         return SoftEnsemble(feature, threshold, torch.zeros(T, 2 ** d, D))
 
     def _optimise(self, ens: SoftEnsemble, x: Tensor, y: Tensor, ctx: Optional[StageContext],
-                  gen: torch.Generator) -> Tuple[List[float], Dict[str, float]]:
+                  gen: torch.Generator, draw: Optional[Tensor] = None
+                  ) -> Tuple[List[float], List[int], Dict[str, float]]:
         """Adam on thresholds and leaves (soft, annealed), then on leaves (hard); updates ``ens``.
 
+        Args:
+            draw: (M,) positions into the rows of x that minibatches are drawn from (a
+                bootstrap sample, repeats included); None: every row once.
+
         Returns:
-            the loss curve: the exact loss over all rows at every re-linearisation point
-            (for ``fit``: the squared error; for ``fk_loss="exact"``: the minibatch losses),
-            and the hardening figures (mean joint errors of the soft ensemble at ``tau_end``, of its
+            the loss curve: the exact loss over all rows at every re-linearisation point and
+            after the last step (for ``fit``: the squared error; for ``fk_loss="exact"``: the
+            minibatch losses), the step of each of its points (0 .. steps + hard_steps), and the
+            hardening figures (mean joint errors of the soft ensemble at ``tau_end``, of its
             hard routing before and after the hard steps) where a joint loss was fitted.
         """
         N = x.shape[0]
+        M = N if draw is None else int(draw.numel())
         active = ens.active()
         base = torch.where(active, ens.threshold, torch.zeros(()))
         spread = x.std(0).clamp_min(1e-4)[ens.feature]  # (T, I)
@@ -417,11 +535,12 @@ class SoftTreeLearner:
             return (w.reshape(xb.shape[0], T * L) @ (v_par * (yscale / T)).reshape(T * L, -1))
 
         total = self.steps + self.hard_steps
-        B = min(self.batch_size, N)
-        perm, pos = torch.randperm(N, generator=gen), 0
+        B = min(self.batch_size, M)
+        perm, pos = torch.randperm(M, generator=gen), 0
         model: Optional[Callable[[Tensor, Tensor], Tensor]] = None
         exact = ctx is not None and self.fk_loss == "exact"
         curve: List[float] = []
+        at: List[int] = []
         report = ctx.progress if ctx is not None else None
         gap: Dict[str, float] = {}
         for step in range(total):
@@ -440,18 +559,20 @@ class SoftTreeLearner:
                     p0 = predict(None, width)
                 model = _squared_error_model(p0, y) if ctx is None else _fk_model(p0, ctx, damping=self.damping)
                 curve.append(math.fsum(model.c.double().tolist()) / N)
+                at.append(step)
                 if step == self.steps and ctx is not None:
                     gap["hardened_error_cm"] = model.error_cm()
                     gap["hardening_gap_cm"] = gap["hardened_error_cm"] - gap["soft_error_cm"]
                 if report is not None:
                     report("fit soft trees", step, total)
-            if pos + B > N:
-                perm, pos = torch.randperm(N, generator=gen), 0
-            rows = perm[pos:pos + B]
+            if pos + B > M:
+                perm, pos = torch.randperm(M, generator=gen), 0
+            rows = perm[pos:pos + B] if draw is None else draw[perm[pos:pos + B]]
             pos += B
             loss = model(rows, predict(rows, width))
             if exact:
                 curve.append(float(loss.detach()))
+                at.append(step)
             t_par.grad, v_par.grad = None, None
             loss.backward()
             opt.step()  # under hard routing the thresholds get no gradient and stay
@@ -462,9 +583,10 @@ class SoftTreeLearner:
             last = _squared_error_model(p0, y) if ctx is None else _fk_model(p0, ctx, False)
             if not exact:
                 curve.append(math.fsum(last.c.double().tolist()) / N)
+                at.append(total)
             if ctx is not None:
                 gap["final_error_cm"] = last.error_cm()
-        return curve, gap
+        return curve, at, gap
 
 
 # --------------------------------------------------------------------------- helpers
@@ -472,6 +594,47 @@ class SoftTreeLearner:
 
 def _rows(a: ArrayLike) -> int:
     return int(a.shape[0])
+
+
+def _bag_size(max_samples: Union[float, int, None], n: int) -> int:
+    """Rows per bootstrap sample: a fraction of n (at least one), a count (at most n), or n."""
+    if max_samples is None:
+        return n
+    if isinstance(max_samples, float):
+        return max(1, int(round(max_samples * n)))
+    if int(max_samples) > n:
+        raise _error("max_samples", f"{max_samples} rows per bootstrap sample, but the stage has only {n}")
+    return int(max_samples)
+
+
+def _context_rows(ctx: StageContext, rows: Tensor, done: int, total: int) -> StageContext:
+    """The context of ``rows`` only; its progress reports count on from ``done`` steps of ``total``."""
+    report = ctx.progress
+    progress = None if report is None else (lambda step, k, _n: report(step, done + k, total))
+    return dataclasses.replace(ctx, q=ctx.q[rows].contiguous(), bones=ctx.bones[rows].contiguous(),
+                               target_joints=ctx.target_joints[rows].contiguous(), progress=progress)
+
+
+def _per_tree(forest: FlatForest, x: Tensor) -> Tensor:
+    """(N, T, D) float64: every hardened tree's own output on the rows of x (its deployed leaf values)."""
+    ids = forest.leaf_ids(x)
+    return forest.leaf_value.double().index_select(0, ids).view(x.shape[0], forest.n_trees, -1)
+
+
+def oob_mean(per_tree: Tensor, inbag: Tensor) -> Tensor:
+    """Each row's mean over the trees whose bootstrap sample missed it.
+
+    Args:
+        per_tree: (N, T, D) float64 outputs of every tree. inbag: (N, T) draw counts.
+
+    Returns:
+        (N, D) float32; a row every sample drew gets the mean of all trees, in tree order, as
+        ``forest.oob_predictions`` gives it.
+    """
+    out = (inbag == 0).double()
+    count = out.sum(1, keepdim=True)
+    total = (per_tree * out.unsqueeze(-1)).sum(1)
+    return torch.where(count > 0, total / count.clamp_min(1.0), per_tree.mean(1)).float()
 
 
 def _as_float(a: ArrayLike, key: str) -> Tensor:

@@ -1,7 +1,7 @@
 # Soft decision-tree ensembles (cascade_torch.learners.soft.SoftTreeLearner): complete
 # trees of sigmoid splits sigma((x_f - t) / (tau s_f)), fitted on the stage's joint loss
 # through the skeleton's forward kinematics (Adam, tau annealed), deployed hardened
-# (tau -> 0) as a flat forest. Needs model.cascade.state_update=in_sample (no bootstrap).
+# (tau -> 0) as a flat forest. model.cascade.state_update=oob needs bootstrap: true.
 _target_: cascade_torch.learners.soft.SoftTreeLearner
 n_trees: 8
 depth: 5
@@ -14,6 +14,12 @@ max_features: 0.3
 min_samples_leaf: 5
 # scikit-learn threads of the warm start (-1: all cores); the result does not depend on it.
 n_jobs: -1
+# Bagging: true fits every tree alone, on the stage loss of its own output, over its own seeded
+# bootstrap sample of the rows (warm start and minibatches from those rows only), so each row
+# has out-of-bag trees and model.cascade.state_update=oob works; false fits all trees jointly
+# on all rows (their mean's loss). max_samples: each bootstrap's size (fraction or count; null: N).
+bootstrap: false
+max_samples: null
 # gauss_newton: exact FK and Jacobian every relinearize_every steps, Adam on the per-frame
 # quadratic model in between; exact: autograd through skeleton.joints at every step (slower).
 fk_loss: gauss_newton
