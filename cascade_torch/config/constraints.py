@@ -30,7 +30,7 @@ __all__ = [
     "describe", "accepts", "check_value", "check", "CASCADE", "FOREST", "SOFT_TREES", "FLAT_FOREST", "DATA",
     "TRAIN", "EVALUATE",
     "BODY_PARTS", "KINDS", "LEAF_DTYPE_NAMES", "PROTOCOLS", "SPLITS", "INIT_POSES", "TARGET_WEIGHTS",
-    "STATE_UPDATES", "LINE_SEARCH_LOSSES", "cascade_rules", "forest_rules",
+    "STATE_UPDATES", "LINE_SEARCH_LOSSES", "cascade_rules", "forest_rules", "soft_rules",
 ]
 
 
@@ -365,6 +365,8 @@ SOFT_TREES: Dict[str, Constraint] = {
     "depth": (Int(1, 12),),
     "warm_start": (Boolean(),),
     "warm_kind": (Options(KINDS),),
+    "bootstrap": (Boolean(),),
+    "max_samples": FOREST["max_samples"],
     "max_features": FOREST["max_features"],
     "min_samples_leaf": FOREST["min_samples_leaf"],
     "n_jobs": FOREST["n_jobs"],
@@ -496,12 +498,26 @@ def forest_rules(values: Any, prefix: str = "", error: ErrorFactory = ConfigErro
                     f"{ms!r} needs bootstrap=True (kind={kind!r}, bootstrap={bootstrap!r})")
 
 
+def soft_rules(values: Any, prefix: str = "", error: ErrorFactory = ConfigError) -> None:
+    """Soft trees: `max_samples` sizes each tree's bootstrap sample, so it needs `bootstrap=true`."""
+    ms, bootstrap = lookup(values, "max_samples", None), lookup(values, "bootstrap", False)
+    if ms is not None and bootstrap is not True:
+        raise error(f"{prefix}.max_samples" if prefix else "max_samples",
+                    f"{ms!r} sizes each soft tree's bootstrap sample and needs bootstrap=true, got "
+                    f"bootstrap={bootstrap!r}")
+
+
 def oob_rule(state_update: Any, learner: Any, key: str, error: ErrorFactory = ConfigError) -> None:
-    """Out-of-bag state updates need a forest with bootstrap samples."""
+    """Out-of-bag state updates need a forest with bootstrap samples, or soft trees with `bootstrap: true`."""
     if state_update != "oob":
         return
     target = str(lookup(learner, "_target_", "") or "")
     bootstrap = lookup(learner, "bootstrap", None)
+    if target.endswith("SoftTreeLearner"):
+        if bootstrap is not True:
+            raise error(key, "'oob' with soft trees needs each tree fitted on its own bootstrap sample: set "
+                             f"learner.bootstrap=true (got bootstrap={bootstrap}), or {key}=in_sample")
+        return
     kind = lookup(learner, "kind", "random")
     if not target.endswith("ForestLearner") or bootstrap is False or (kind == "extra" and not bootstrap):
         raise error(key, "'oob' needs a bootstrap forest (learner: forest with kind=random or bootstrap=true), "

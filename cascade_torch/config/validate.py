@@ -20,7 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from ..skeleton.definition import skeleton_signature
 from .constraints import (CASCADE, DATA, EVALUATE, FOREST, PROTOCOLS, SOFT_TREES, TRAIN, ConfigError,
-                          cascade_rules, check, forest_rules, lookup, oob_rule)
+                          cascade_rules, check, forest_rules, lookup, oob_rule, soft_rules)
 from .constraints import _ABSENT as _MISSING
 from .constraints import _is_real as _is_num
 
@@ -83,6 +83,7 @@ def check_learner(cfg: Any, prefix: str = "learner") -> None:
     target = str(node.get("_target_", ""))
     if target.endswith("SoftTreeLearner"):
         check(SOFT_TREES, node, prefix)
+        soft_rules(node, prefix)
     if not target.endswith("ForestLearner"):
         return
     check(FOREST, node, prefix)
