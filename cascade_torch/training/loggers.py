@@ -4,11 +4,39 @@
 import math
 import struct
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional, Union
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import torch
 
 from ..io.atomic import PathLike
+
+
+LEARNER_CURVE_TAG = "learner/loss"
+"""TensorBoard tag of the per-step loss curves of the learners' own fits (soft trees)."""
+
+
+def learner_curve_points(curve: Mapping[str, Sequence[Any]], stage_step: int) -> List[Tuple[int, float]]:
+    """The (TensorBoard step, loss) points of one stage's learner curve.
+
+    Fit step j of the stage logged at stage step s (1, 2, ...) goes to step ``s * 10**k + j``,
+    ``10**k`` the first power of ten above the fit's last step (80 steps: 100): the x axis reads
+    as the stage then the step (``325``: stage 3, step 25), the stages' curves follow one
+    another on one chart, and every point of stage s lies at or after step s. That last
+    property is what the trainer's resume needs: it purges the steps from its checkpoint's
+    stage count + 1 on, which drops the killed process's next stage whole (none of its points
+    is left to be logged twice), and then logs again the purged points of the stages it
+    restored, from their checkpointed logs (none is lost).
+
+    Args:
+        curve: ``{"step": [j, ...], "loss": [value, ...]}`` (``learner_curve`` of a stage's logs).
+        stage_step: the stage's step, as its scalars were logged.
+    """
+    steps = [int(j) for j in curve.get("step", [])]
+    losses = [float(v) for v in curve.get("loss", [])]
+    if not steps or len(steps) != len(losses):
+        return []
+    stride = 10 ** len(str(max(0, max(steps))))
+    return [(int(stage_step) * stride + j, v) for j, v in zip(steps, losses)]
 
 
 class TensorBoardLogger:

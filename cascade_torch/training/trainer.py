@@ -35,7 +35,7 @@ from ..cluster.backend import ComputeBackend, compute_backend
 from ..io.atomic import PathLike
 from ..io.checkpoint import CHECKPOINT_FORMAT, CheckpointError, load_checkpoint, plain_data, save_checkpoint
 from .callbacks import Callback, ModelCheckpoint, ProgressBar
-from .loggers import TensorBoardLogger, flatten_logs
+from .loggers import LEARNER_CURVE_TAG, TensorBoardLogger, flatten_logs, learner_curve_points
 
 log = logging.getLogger(__name__)
 
@@ -219,6 +219,10 @@ class Trainer:
             self.logger.set_purge_step(self.global_step + 1 if ckpt_path is not None else None)
             if self.config_text and ckpt_path is None:  # a resumed run's config is already there
                 self.logger.log_text("config", self.config_text)
+            if ckpt_path is not None:
+                # the restored stages' learner curves reach past the purge step: log those points again
+                for i, past in enumerate(self.history):
+                    self._log_learner_curve(past, i + 1, since=self.global_step + 1)
         if hasattr(module, "set_progress_hook"):
             module.set_progress_hook(self._progress)
         self._call("on_fit_start")
@@ -239,6 +243,7 @@ class Trainer:
             self.callback_metrics = logs
             if self.logger is not None:
                 self.logger.log_metrics(self._scalars(logs), step=self.global_step)
+                self._log_learner_curve(logs, self.global_step)
             left = module.n_stages - module.stages_done
             eta = self.fit_time_s / max(1, len(self.history)) * left
             log.info("stage %d/%d %s: %s; about %s left", self.global_step, module.n_stages, logs.get("group"),
@@ -250,11 +255,21 @@ class Trainer:
             self._call("on_fit_end")
         self.state = "finished" if module.done else "stopped"
 
+    def _log_learner_curve(self, logs: Mapping[str, Any], stage_step: int, since: int = 0) -> None:
+        """The stage's learner curve (`learner_curve` of its logs, soft trees) under `LEARNER_CURVE_TAG`,
+        its points at TensorBoard steps >= `since` (`loggers.learner_curve_points`)."""
+        curve = logs.get("learner_curve")
+        if self.logger is None or not isinstance(curve, Mapping):
+            return
+        for step, loss in learner_curve_points(curve, stage_step):
+            if step >= since:
+                self.logger.log_metrics({LEARNER_CURVE_TAG: loss}, step=step)
+
     @staticmethod
     def _scalars(logs: Mapping[str, Any]) -> Dict[str, float]:
         """Per-stage logs as TensorBoard tags: `train/...`, `val/...`, `stage/...`."""
         out: Dict[str, float] = {}
-        for k, v in flatten_logs(logs).items():
+        for k, v in flatten_logs({k: v for k, v in logs.items() if k != "learner_curve"}).items():
             if k in ("stage",):
                 continue
             head = k.split("/", 1)[0]
