@@ -80,6 +80,8 @@ def test_the_two_view_experiment_uses_bootstrapped_extra_trees(tmp_path):
     ("camera.fx=-5", "camera.fx"),
     ("trainer.max_stages=-2", "trainer.max_stages"),
     ("learner.kind=extra model.cascade.state_update=oob", "model.cascade.state_update"),
+    ("learner=soft model.cascade.state_update=oob", "model.cascade.state_update"),
+    ("learner=soft learner.max_samples=0.5", "learner.max_samples"),
     ("trainer.callbacks.early_stopping.patience=0", "trainer.callbacks.early_stopping.patience"),
 ])
 def test_bad_values_name_their_key(tmp_path, override, key):
@@ -87,6 +89,15 @@ def test_bad_values_name_their_key(tmp_path, override, key):
     with pytest.raises(ConfigError) as e:
         validate_train_config(cfg)
     assert e.value.key == key and str(e.value).startswith(key)
+
+
+def test_soft_trees_with_out_of_bag_updates_need_their_bootstrap(tmp_path):
+    cfg = _train_cfg(tmp_path, "learner=soft", "model.cascade.state_update=oob")
+    with pytest.raises(ConfigError, match="learner.bootstrap=true"):
+        validate_train_config(cfg)
+    cfg = _train_cfg(tmp_path, "learner=soft", "learner.bootstrap=true", "learner.max_samples=0.8",
+                     "model.cascade.state_update=oob")
+    assert validate_train_config(cfg) is None
 
 
 def test_all_stage_counts_zero_is_refused(tmp_path):

@@ -1,11 +1,15 @@
-"""learners.soft: soft trees fit the joint loss through FK, harden exactly, and are deterministic."""
+"""learners.soft: soft trees fit the joint loss through FK, harden exactly, bag for out-of-bag
+predictions, and are deterministic."""
+
+import dataclasses
 
 import numpy as np
 import pytest
 import torch
 
 from cascade_torch.camera.pinhole import Camera
-from cascade_torch.learners import SoftTreeLearner, StageContext, StageLearner, supports_stage_context
+from cascade_torch.learners import (SoftTreeLearner, StageContext, StageLearner, StageOOBLearner,
+                                    supports_stage_context, supports_stage_oob)
 from cascade_torch.learners.forest import FlatForest, fit_forest
 from cascade_torch.learners.soft import SoftEnsemble, harden, heap_from_trees
 from cascade_torch.model.cascade import CascadeConfig, CascadedPoseRegressor, CascadeFitter, FrameSet
@@ -170,6 +174,119 @@ def test_a_soft_cascade_trains_saves_and_compiles(tmp_path):
         assert (fast(depth[:5])[0] - q1).abs().max() < 1e-5
     # bone lengths stay exact: the model outputs angles
     assert all(type(st.regressor).__name__ == "FlatForest" for st in model.stages)
+
+
+BAGGED = dict(SMALL, bootstrap=True, max_samples=0.6)
+
+
+def _one_tree(forest: FlatForest, t: int, n_features: int) -> FlatForest:
+    """Tree t of a fitted forest, alone (its deployed arrays)."""
+    trees = forest.runtime_tables().trees
+    return FlatForest(trees.left[t:t + 1], trees.right[t:t + 1], trees.feature[t:t + 1],
+                      trees.threshold[t:t + 1], trees.value[t:t + 1], n_features)
+
+
+def test_oob_predictions_are_the_mean_of_the_trees_that_missed_the_row():
+    X, Y, ctx = _stage(seed=4)
+    learner = SoftTreeLearner(**BAGGED)
+    assert supports_stage_oob(learner) and isinstance(learner, StageOOBLearner)
+    reg, oob = learner.fit_stage_oob(X, Y, 3, ctx)
+    inbag = learner.last_fit["inbag"]
+    N, T = inbag.shape
+    assert (N, T) == (X.shape[0], 3) and oob.shape == Y.shape and oob.dtype == torch.float32
+    assert (inbag.sum(0) == round(0.6 * N)).all()  # max_samples rows per tree, with replacement
+    with torch.no_grad():
+        per_tree = torch.stack([_one_tree(reg, t, X.shape[1])(X) for t in range(T)], 1).double()  # (N, T, D)
+        assert torch.allclose(per_tree.mean(1).float(), reg(X), atol=1e-6)  # the forest is the trees' mean
+    missed = inbag == 0
+    assert missed.any(1).float().mean() > 0.7 and not missed.all()
+    for i in range(N):
+        trees = per_tree[i, missed[i]] if missed[i].any() else per_tree[i]  # every sample drew it: all trees
+        assert torch.allclose(oob[i].double(), trees.mean(0), atol=1e-6), i
+    fit = learner.last_fit
+    assert fit["oob_error_cm"] > fit["final_error_cm"]  # in-sample looks better than it is
+    assert fit["loss_curve_steps"] == [0, 10, 20, 30, 40] and len(fit["loss_curve"]) == 5
+
+
+def test_no_tree_that_makes_a_rows_oob_prediction_saw_the_row():
+    """Move one row's target: its out-of-bag prediction keeps its bits, the in-sample one does not."""
+    X, Y, ctx = _stage(seed=5)
+    learner = SoftTreeLearner(**BAGGED)
+    reg, oob = learner.fit_stage_oob(X, Y, 9, ctx)
+    inbag = learner.last_fit["inbag"]
+    r = int(torch.nonzero((inbag > 0).any(1) & (inbag == 0).any(1))[0])
+    target = ctx.target_joints.clone()
+    target[r] += 0.3
+    Y2 = Y.clone()
+    Y2[r] += 1.0
+    moved = dataclasses.replace(ctx, target_joints=target)
+    reg2, oob2 = SoftTreeLearner(**BAGGED).fit_stage_oob(X, Y2, 9, moved)
+    assert torch.equal(oob2[r], oob[r])
+    with torch.no_grad():
+        assert not torch.equal(reg2(X[r:r + 1]), reg(X[r:r + 1]))
+
+
+def test_bagged_fits_same_bits_whatever_the_thread_count():
+    X, Y, ctx = _stage(seed=6)
+    n = torch.get_num_threads()
+    out = []
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        try:
+            reg, oob = SoftTreeLearner(**BAGGED).fit_stage_oob(X, Y, 7, ctx)
+            out.append((reg.state_dict(), oob))
+        finally:
+            torch.set_num_threads(n)
+    assert torch.equal(out[0][1], out[1][1])
+    assert all(torch.equal(out[0][0][k], out[1][0][k]) for k in out[0][0])
+    # fit_stage with bootstrap is the same forest, without the out-of-bag pass
+    plain = SoftTreeLearner(**BAGGED).fit_stage(X, Y, 7, ctx).state_dict()
+    assert all(torch.equal(plain[k], out[0][0][k]) for k in plain)
+
+
+def test_fit_oob_on_a_squared_error_and_the_bootstrap_it_needs():
+    X, Y = _regression(300)
+    reg, oob = SoftTreeLearner(**BAGGED).fit_oob(X, Y, 2)
+    with torch.no_grad():
+        inside, outside = float(((reg(X) - Y) ** 2).mean()), float(((oob - Y) ** 2).mean())
+    assert inside < outside < float(((Y - Y.mean(0)) ** 2).mean())
+    with pytest.raises(ForestError, match="bootstrap"):
+        SoftTreeLearner(**SMALL).fit_oob(X, Y, 2)
+    with pytest.raises(ForestError, match="max_samples"):
+        SoftTreeLearner(max_samples=0.5)
+    with pytest.raises(ForestError, match="max_samples"):
+        SoftTreeLearner(**dict(BAGGED, max_samples=301)).fit(X, Y, 0)
+
+
+def test_a_soft_cascade_with_out_of_bag_updates_trains():
+    """state_update=oob with bagged soft trees: the cascade moves its training poses by the out-of-bag means."""
+    sk = Skeleton.default()
+    g = torch.Generator().manual_seed(1)
+    n = 60
+    q = sk.a_pose().expand(n, -1).clone()
+    q[:, 6:] += 0.2 * torch.randn(n, 32, generator=g)
+    q[:, 2] = 2.0 + torch.rand(n, generator=g)
+    bones = sk.default_bones().expand(n, -1).clone()
+    depth, _ = render(q, bones, CAM)
+    cfg = CascadeConfig(root_stages=1, torso_stages=1, limb_stages=1, n_features=20, seed=2, init_points=256,
+                        state_update="oob")
+    fitter = CascadeFitter(cfg, SoftTreeLearner(**dict(BAGGED, max_samples=None)), FrameSet(depth, q, bones, CAM))
+    logs = [fitter.fit_stage() for _ in range(fitter.n_stages)]
+    assert all(lg["learner_oob_error_cm"] > 0 and lg["learner_curve"]["step"][-1] == 40 for lg in logs)
+    assert logs[-1]["loss_after"] < logs[0]["loss_before"]
+    # the training poses moved by the out-of-bag predictions: worse than the model's own in-sample ones
+    with torch.no_grad():
+        _, J = fitter.model.eval()(depth, bones)
+    in_sample = float((J - fitter._train.gt).norm(dim=-1).mean()) * 100
+    assert logs[-1]["train"]["mean_joint_error_cm"] > in_sample
+    with pytest.raises(ValueError, match="fit_stage_oob"):
+        CascadeFitter(cfg, _NoOOBStageLearner(**SMALL), FrameSet(depth, q, bones, CAM)).fit_stage()
+
+
+class _NoOOBStageLearner(SoftTreeLearner):
+    """A stage learner without fit_stage_oob (the cascade must say so, not fall back to fit_oob)."""
+
+    fit_stage_oob = None
 
 
 def test_the_hydra_config_builds_the_learner():

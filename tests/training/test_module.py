@@ -169,8 +169,9 @@ def test_normalise_stage_logs_and_thresholds():
     logs = {"stage": 3, "group": "torso", "beta": 0.5, "loss_before": 2.0, "loss_after": 1.0,
             "train": {"mean_joint_error_cm": 9.0, "group_error_cm": {"torso": 7.0, "root": 3.0}},
             "val": {"mean_joint_error_cm": 10.0, "group_error_cm": {"torso": 8.0}}, "seconds": {"fit": 1.5},
-            "n_features": 24}
+            "n_features": 24, "learner_curve": {"step": [0, 80], "loss": [2.0, 1.0]}}
     out = normalise_stage_logs(logs)
+    assert out["learner_curve"] == {"step": [0, 80], "loss": [2.0, 1.0]}  # for the trainer's learner/loss
     assert out["train_error_cm"] == 9.0 and out["val_error_cm"] == 10.0
     assert out["train_group_error_cm"] == 7.0 and out["val_group_error_cm"] == 8.0
     assert out["train_error_cm_by_group"] == {"torso": 7.0, "root": 3.0}
@@ -189,6 +190,17 @@ def test_reporting_learner_forwards_out_of_bag_fits():
     reg, oob = wrapped.fit_oob(x, y, seed=1)
     assert oob.shape == (64, 2) and reg(x).shape == (64, 2) and len(seen) == 2
     assert not hasattr(_ReportingLearner(LinearLearner(), lambda *a: None), "fit_oob")
+
+
+def test_reporting_learner_keeps_a_soft_learners_stage_fits():
+    """Soft trees have fit_oob too: the wrapper must still offer fit_stage and fit_stage_oob, or the
+    cascade would fit them on the target instead of the joint loss."""
+    from cascade_torch.learners import SoftTreeLearner, supports_oob, supports_stage_context, supports_stage_oob
+    from cascade_torch.training.module import _ReportingLearner
+
+    for bootstrap in (False, True):
+        wrapped = _ReportingLearner(SoftTreeLearner(bootstrap=bootstrap), lambda *a: None)
+        assert supports_stage_context(wrapped) and supports_stage_oob(wrapped) and supports_oob(wrapped)
 
 
 def test_spec_hash_leaves_out_truncate_while_it_is_off():

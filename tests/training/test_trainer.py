@@ -15,7 +15,7 @@ import torch
 from cascade_torch.io.atomic import atomic_write_bytes
 from cascade_torch.io.checkpoint import CHECKPOINT_FORMAT, CheckpointError, load_checkpoint
 from cascade_torch.training.callbacks import Backfit, Callback, EarlyStopping, ModelCheckpoint, ProgressBar
-from cascade_torch.training.loggers import TensorBoardLogger, flatten_logs
+from cascade_torch.training.loggers import LEARNER_CURVE_TAG, TensorBoardLogger, flatten_logs, learner_curve_points
 from cascade_torch.training.trainer import Trainer
 
 
@@ -299,6 +299,52 @@ def test_tensorboard_logger_writes_scalars_text_images_and_hparams(tmp_path):
     assert "hparams/test_error_cm" in tags["scalars"]
     plugins = acc.PluginTagToContent("hparams")
     assert "_hparams_/experiment" in plugins and "_hparams_/session_start_info" in plugins
+
+
+class CurveModule(FakeModule):
+    """A fake module whose learner reports its fit's loss at steps 0, 4 and 8 (like the soft trees)."""
+
+    def training_stage(self) -> Dict[str, Any]:
+        logs = super().training_stage()
+        i = logs["stage"]
+        logs["learner_curve"] = {"step": [0, 4, 8], "loss": [1.0 / (i + 1), 0.5 / (i + 1), 0.25 / (i + 1)]}
+        return logs
+
+
+def _curve(root: Path) -> List[Any]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(root / "tensorboard"), size_guidance={"scalars": 0})
+    acc.Reload()
+    return [(e.step, round(e.value, 6)) for e in acc.Scalars(LEARNER_CURVE_TAG)]
+
+
+def test_learner_curves_go_to_tensorboard_once_through_a_resume(tmp_path):
+    # stage s's fit step j at s * 10 + j: the x axis reads stage then step
+    logger = TensorBoardLogger(tmp_path / "full")
+    _fit(tmp_path / "full", module=CurveModule(PLAN), logger=logger)
+    logger.finalize()
+    full = _curve(tmp_path / "full")
+    assert [st for st, _ in full] == [10 * s + j for s in range(1, 6) for j in (0, 4, 8)]
+    assert full[:3] == [(10, 1.0), (14, 0.5), (18, 0.25)]
+    assert learner_curve_points({"step": [0, 25, 80], "loss": [3, 2, 1]}, 7) == [(700, 3.0), (725, 2.0), (780, 1.0)]
+
+    # a process checkpoints 2 stages, logs its third stage's curve and dies; the resumed run
+    # neither keeps that stage's points twice nor loses the restored stages' purged points
+    logger = TensorBoardLogger(tmp_path / "part")
+    _fit(tmp_path / "part", max_stages=2, module=CurveModule(PLAN), logger=logger)
+    for st, v in [(30, 9.0), (34, 9.0), (38, 9.0)]:
+        logger.log_metrics({LEARNER_CURVE_TAG: v}, step=st)
+    logger.finalize()
+    logger = TensorBoardLogger(tmp_path / "part")
+    _fit(tmp_path / "part", ckpt_path=tmp_path / "part" / "checkpoints" / "last.ckpt", module=CurveModule(PLAN),
+         logger=logger)
+    logger.finalize()
+    assert _curve(tmp_path / "part") == full
+    # the curve stays in the checkpointed history, out of the stage scalars
+    ck = load_checkpoint(tmp_path / "part" / "checkpoints" / "last.ckpt")
+    assert ck["trainer"]["history"][0]["learner_curve"]["step"] == [0, 4, 8]
+    assert not any(k.startswith("stage/learner_curve") for k in Trainer._scalars(ck["trainer"]["history"][0]))
 
 
 def test_validate_and_test_report_metrics_to_callbacks(tmp_path):
