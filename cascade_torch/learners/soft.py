@@ -326,6 +326,12 @@ class SoftTreeLearner:
         tau_start, tau_end: routing temperature (in feature spreads), annealed geometrically.
         leaf_dtype, block_depth: of the returned ``FlatForest``.
         seed: fallback seed (the cascade passes one per stage).
+        last_fit: the last fit's report: ``loss_curve`` (its loss, ``_optimise``; bagged: the
+            mean over the trees, each over its own sample) at the steps ``loss_curve_steps``,
+            ``seconds``, ``loss_first`` / ``loss_last``, the hardening figures in cm and, bagged,
+            ``tree_error_cm`` (a tree alone on its sample), ``final_error_cm`` (the ensemble on
+            all rows), ``oob_error_cm`` (its out-of-bag means, with them) and ``inbag`` ((N, T)
+            int32 draw counts). The cascade logs its numbers as ``learner_*`` stage scalars.
     """
 
     n_trees: int = _default("n_trees")
@@ -434,6 +440,8 @@ class SoftTreeLearner:
                             gap["oob_error_cm"] = _fk_model(predictions, ctx, False).error_cm()
         self.last_fit = {"loss_curve": curve, "loss_curve_steps": at, "seconds": time.perf_counter() - t0,
                          **_curve_summary(curve), **gap}
+        if self.bootstrap:
+            self.last_fit["inbag"] = inbag  # (N, T) int32: how often tree t's sample drew row i
         return forest, predictions
 
     def _fit_bagged(self, x: Tensor, y: Tensor, seed: int, ctx: Optional[StageContext]
