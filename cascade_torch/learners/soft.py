@@ -53,9 +53,9 @@ count.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import time
-import dataclasses
 from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, Dict, Iterator, List, Optional, Tuple, Union
 
