@@ -146,16 +146,21 @@ def test_bad_values_are_refused_by_name():
                       int)
 
 
-def test_a_soft_cascade_trains_saves_and_compiles(tmp_path):
-    """The cascade hands the learner its stage context; the model saves, loads and packs like a forest's."""
+def _frames(seed: int, n: int = 60):
+    """n rendered frames of perturbed A-poses 2-3 m from the camera: depth, q, bones."""
     sk = Skeleton.default()
-    g = torch.Generator().manual_seed(0)
-    n = 60
+    g = torch.Generator().manual_seed(seed)
     q = sk.a_pose().expand(n, -1).clone()
     q[:, 6:] += 0.2 * torch.randn(n, 32, generator=g)
     q[:, 2] = 2.0 + torch.rand(n, generator=g)
     bones = sk.default_bones().expand(n, -1).clone()
     depth, _ = render(q, bones, CAM)
+    return depth, q, bones
+
+
+def test_a_soft_cascade_trains_saves_and_compiles(tmp_path):
+    """The cascade hands the learner its stage context; the model saves, loads and packs like a forest's."""
+    depth, q, bones = _frames(seed=0)
     cfg = CascadeConfig(root_stages=1, torso_stages=1, limb_stages=1, n_features=20, seed=2, init_points=256,
                         state_update="in_sample")
     learner = SoftTreeLearner(**SMALL)
@@ -260,14 +265,7 @@ def test_fit_oob_on_a_squared_error_and_the_bootstrap_it_needs():
 
 def test_a_soft_cascade_with_out_of_bag_updates_trains():
     """state_update=oob with bagged soft trees: the cascade moves its training poses by the out-of-bag means."""
-    sk = Skeleton.default()
-    g = torch.Generator().manual_seed(1)
-    n = 60
-    q = sk.a_pose().expand(n, -1).clone()
-    q[:, 6:] += 0.2 * torch.randn(n, 32, generator=g)
-    q[:, 2] = 2.0 + torch.rand(n, generator=g)
-    bones = sk.default_bones().expand(n, -1).clone()
-    depth, _ = render(q, bones, CAM)
+    depth, q, bones = _frames(seed=1)
     cfg = CascadeConfig(root_stages=1, torso_stages=1, limb_stages=1, n_features=20, seed=2, init_points=256,
                         state_update="oob")
     fitter = CascadeFitter(cfg, SoftTreeLearner(**dict(BAGGED, max_samples=None)), FrameSet(depth, q, bones, CAM))
