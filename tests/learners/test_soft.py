@@ -111,16 +111,22 @@ def test_output_scale_is_the_step_per_output_unit():
     assert _loss(lambda x: reg(x) / w, X, ctx) < 0.8 * _loss(lambda x: torch.zeros(x.shape[0], 4), X, ctx)
 
 
-def test_same_bits_whatever_the_thread_count():
-    X, Y, ctx = _stage(seed=3)
+def _at_one_and_two_threads(fit):
+    """`fit()` run with torch at 1 and then 2 threads (the caller's count restored): both results."""
     n = torch.get_num_threads()
     out = []
     for threads in (1, 2):
         torch.set_num_threads(threads)
         try:
-            out.append(SoftTreeLearner(**SMALL).fit_stage(X, Y, 7, ctx).state_dict())
+            out.append(fit())
         finally:
             torch.set_num_threads(n)
+    return out
+
+
+def test_same_bits_whatever_the_thread_count():
+    X, Y, ctx = _stage(seed=3)
+    out = _at_one_and_two_threads(lambda: SoftTreeLearner(**SMALL).fit_stage(X, Y, 7, ctx).state_dict())
     assert out[0].keys() == out[1].keys()
     for k in out[0]:
         assert torch.equal(out[0][k], out[1][k]), k
@@ -233,15 +239,12 @@ def test_no_tree_that_makes_a_rows_oob_prediction_saw_the_row():
 
 def test_bagged_fits_same_bits_whatever_the_thread_count():
     X, Y, ctx = _stage(seed=6)
-    n = torch.get_num_threads()
-    out = []
-    for threads in (1, 2):
-        torch.set_num_threads(threads)
-        try:
-            reg, oob = SoftTreeLearner(**BAGGED).fit_stage_oob(X, Y, 7, ctx)
-            out.append((reg.state_dict(), oob))
-        finally:
-            torch.set_num_threads(n)
+
+    def fit():
+        reg, oob = SoftTreeLearner(**BAGGED).fit_stage_oob(X, Y, 7, ctx)
+        return reg.state_dict(), oob
+
+    out = _at_one_and_two_threads(fit)
     assert torch.equal(out[0][1], out[1][1])
     assert all(torch.equal(out[0][0][k], out[1][0][k]) for k in out[0][0])
     # fit_stage with bootstrap is the same forest, without the out-of-bag pass
